@@ -1,0 +1,23 @@
+# Parameters of pi_controller with the thesis defaults (Temeltürk 2018). SI units.
+# Load with: ros2 run piezo_flapper_ros pi_controller --ros-args --params-file config/pi_controller.yaml
+# Doubles must be written with a decimal point or exponent (1.0, not 1).
+/**:
+  ros__parameters:
+    # Operating mode; Section 4.3, Fig. 41
+    mode: 'pi_feedforward'
+    # Measurement the PI closes the loop on; Section 3.7: the strain gauge on the APA
+    feedback: 'strain_gauge'
+    # Proportional gain [V/m]; tuned on the model to Table 7, docs/model.md
+    kp: 100000.0
+    # Integral gain [V/(m s)]; tuned on the model to Table 7, docs/model.md
+    ki: 5000000000.0
+    # Lowest drive (piezo) voltage [V]; Section 3.6: -20 V
+    u_min: -20.0
+    # Highest drive (piezo) voltage [V]; Section 3.6: +150 V
+    u_max: 150.0
+    # Anti-windup strategy; control_toolbox strategies
+    antiwindup: 'back_calculation'
+    # Back-calculation time constant (0: kp/ki) [s]; control_toolbox
+    tracking_time_constant: 0.0
+    # Nominal step rate (sets the first step dt) [Hz]; read-only
+    control_rate_hz: 10000.0

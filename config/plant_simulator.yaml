@@ -1,0 +1,73 @@
+# Parameters of plant_simulator with the thesis defaults (Temeltürk 2018). SI units.
+# Load with: ros2 run piezo_flapper_ros plant_simulator --ros-args --params-file config/plant_simulator.yaml
+# Doubles must be written with a decimal point or exponent (1.0, not 1).
+/**:
+  ros__parameters:
+    # Bouc-Wen loop-width parameter A [m/V]; Table 12 (0.2023 um/V)
+    bouc_wen_A: 2.02306275e-07
+    # Bouc-Wen parameter B (beta) [1/V]; Table 12
+    bouc_wen_B: 0.024332686
+    # Bouc-Wen parameter C (gamma) [1/V]; Table 12
+    bouc_wen_C: 0.002060996
+    # Piezo constant d of y = d*V - h [m/V]; Table 12 (0.6025 um/V)
+    bouc_wen_d: 6.02451096e-07
+    # Bouc-Wen smoothness exponent n [1]; Section 3.4.3: n = 1
+    bouc_wen_n: 1.0
+    # Assembled fundamental mode of APA + flapper [Hz]; Section 3.7: 1645 Hz by chirp
+    mode_hz: 1645.0
+    # Damping ratio of the mode [1]; Table 11: b/(2 sqrt(k m)) = 0.172
+    damping_ratio: 0.17206180040292132
+    # Static fraction of free stroke left under the flapper load, K_APA/(K_APA+K_flapper) [1]; Section 3.5.2: 1.264/(1.264+0.58)
+    coupling: 0.6854663774403471
+    # Nozzle-point displacement per APA-tip displacement, d_f/d_p [1]; Table 13: 3.6/4.5
+    lever: 0.8
+    # Amplifier driving the stack; Section 3.6 (LA75C voltage) / Section 4.3 (charge)
+    amplifier_mode: 'voltage'
+    # Lowest amplifier output (piezo) voltage [V]; Section 3.6: -20 V
+    v_min: -20.0
+    # Highest amplifier output (piezo) voltage [V]; Section 3.6: +150 V
+    v_max: 150.0
+    # Amplifier slew limit, current limit / capacitance [V/s]; Section 3.6 2.4 A, Table 6 1.55 uF
+    slew_v_per_s: 1548387.0967741935
+    # Amplifier first-order bandwidth [Hz]; full-power bandwidth slew/(pi*170 V), docs/model.md
+    amp_bandwidth_hz: 2899.2171796626094
+    # Charge drive: share of the voltage-drive hysteresis left above the corner [1]; fitted to Table 17, docs/model.md
+    charge_hysteresis_factor: 0.05
+    # Charge drive: DC-stabilisation corner below which the stack is voltage driven [Hz]; fitted to Table 17, docs/model.md
+    charge_corner_hz: 0.1
+    # Internal integration rate of the plant [Hz]; docs/model.md; read-only
+    internal_rate_hz: 100000.0
+    # Strain-gauge sample rate (0: every control step) [Hz]; Section 3.6 (SG75); read-only
+    strain_gauge_rate_hz: 0.0
+    # Laser (ILD2300) sample rate (0: every control step) [Hz]; Section 1.4: 1000 Hz; read-only
+    laser_rate_hz: 1000.0
+    # Strain-gauge noise, 1 sigma [m]; Section 3.7: ~0.1 um amplitude read as 3 sigma
+    strain_gauge_noise_m: 3.3333333333333334e-08
+    # Laser noise, 1 sigma [m]; Section 3.7: ~0.1 um amplitude read as 3 sigma
+    laser_noise_m: 3.3333333333333334e-08
+    # Strain-gauge quantisation step [m]; Table 6: 1 nm resolution
+    strain_gauge_quantum_m: 1.0e-09
+    # Laser quantisation step [m]; Table 6: 1 nm resolution
+    laser_quantum_m: 1.0e-09
+    # Seed of the sensor noise (runs are reproducible); read-only
+    seed: 0
+    # Control step rate (one drive command per step) [Hz]; docs/model.md: Table 7 needs several kHz; read-only
+    control_rate_hz: 10000.0
+    # lockstep: simulated time, plant owns /clock; realtime: wall-clock steps; read-only
+    time_mode: 'lockstep'
+    # Step the plant (false: hold, for a runner that starts it once the graph is up)
+    running: true
+    # Start only when this many subscribers see `measurement`
+    min_subscribers: 1
+    # Stop stepping after this much plant time (0: never) [s]
+    duration_s: 0.0
+    # Wall time without the drive for the current step before the measurement is published again [s]
+    lockstep_timeout_s: 1.0
+    # Real time: no fresh drive for this long drives the stack to safe_voltage and raises a fault [s]; Section 3.6 emergency stop
+    command_timeout_s: 0.05
+    # Voltage applied on a command timeout [V]
+    safe_voltage: 0.0
+    # Lockstep: publish /clock every this much plant time (the other nodes pair by stamp, so their clocks only need to follow, not lead) [s]; docs/performance.md; read-only
+    clock_period_s: 0.001
+    # Period of the diagnostics message (plant time) [s]
+    diagnostics_period_s: 0.1

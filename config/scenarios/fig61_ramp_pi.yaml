@@ -1,0 +1,29 @@
+# Fig. 61 / Fig. 62 (PI on the ramp)
+# The ramp of Fig. 59 in flapper metres with the PI controller on the strain gauge. The thesis
+# computed (9.823 - 9.593)/19 = 1.2 % hysteresis. Run at 2 kHz with the integral gain scaled down
+# to 2e9 V/(m s) (the default 5e9 is tuned for 10 kHz; a 20 s ramp needs no kHz bandwidth).
+name: fig61_ramp_pi
+reproduces: Fig. 61 / Fig. 62 (PI on the ramp)
+description: The ramp of Fig. 59 in flapper metres with the PI controller on the strain gauge. The
+  thesis computed (9.823 - 9.593)/19 = 1.2 % hysteresis. Run at 2 kHz with the integral gain scaled
+  down to 2e9 V/(m s) (the default 5e9 is tuned for 10 kHz; a 20 s ramp needs no kHz bandwidth).
+thesis:
+  hysteresis_percent: 1.2
+control_rate_hz: 2000.0
+nodes:
+  reference_generator:
+    kind: ramp
+    unit: m
+    high: 1.6518398814403475e-05
+    low: 0.0
+    leg_s: 10.0
+    cycles: 3
+  pi_controller:
+    mode: pi
+    ki: 2000000000.0
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  max: 1.2
+  source: Fig. 61

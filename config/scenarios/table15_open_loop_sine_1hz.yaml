@@ -1,0 +1,40 @@
+# Table 15 (1 Hz sine), Fig. 47
+# Open loop, a sine of 0-150 V at the piezo at 1 Hz, the APA free of load as in the
+# characterisation tests of Section 4.2. The thesis fitted one Bouc-Wen set per test and reports
+# 14.97 % hysteresis for this one; all of Table 15 lies in 10.26-14.97 %. We run the single Table
+# 12 model and expect to land in that band. 3 cycles (the inner one is analysed) keep the slow
+# runs short.
+name: table15_open_loop_sine_1hz
+reproduces: Table 15 (1 Hz sine), Fig. 47
+description: Open loop, a sine of 0-150 V at the piezo at 1 Hz, the APA free of load as in the characterisation
+  tests of Section 4.2. The thesis fitted one Bouc-Wen set per test and reports 14.97 % hysteresis
+  for this one; all of Table 15 lies in 10.26-14.97 %. We run the single Table 12 model and expect
+  to land in that band. 3 cycles (the inner one is analysed) keep the slow runs short.
+thesis:
+  hysteresis_percent: 14.97
+control_rate_hz: 1000.0
+seed: 0
+quick: true
+nodes:
+  reference_generator:
+    kind: sine
+    unit: V
+    amplitude: 75.0
+    offset: 75.0
+    frequency_hz: 1.0
+    cycles: 3
+  pi_controller:
+    mode: open_loop
+  hysteresis_analyzer:
+    input_signal: piezo_voltage
+    hysteresis_limit_percent: 100.0
+    stroke_limit_m: 0.001
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  min: 10.26
+  source: Table 15 band, low end
+- metric: hysteresis_percent
+  max: 14.97
+  source: Table 15 band, high end

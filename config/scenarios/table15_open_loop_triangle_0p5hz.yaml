@@ -1,0 +1,41 @@
+# Table 15 (0.5 Hz triangle), Fig. 52
+# Open loop, a triangle of 0-150 V at the piezo at 0.5 Hz, the APA free of load as in the
+# characterisation tests of Section 4.2. The thesis fitted one Bouc-Wen set per test and reports
+# 12.89 % hysteresis for this one; all of Table 15 lies in 10.26-14.97 %. We run the single Table
+# 12 model and expect to land in that band. 3 cycles (the inner one is analysed) keep the slow
+# runs short.
+name: table15_open_loop_triangle_0p5hz
+reproduces: Table 15 (0.5 Hz triangle), Fig. 52
+description: Open loop, a triangle of 0-150 V at the piezo at 0.5 Hz, the APA free of load as in
+  the characterisation tests of Section 4.2. The thesis fitted one Bouc-Wen set per test and reports
+  12.89 % hysteresis for this one; all of Table 15 lies in 10.26-14.97 %. We run the single Table
+  12 model and expect to land in that band. 3 cycles (the inner one is analysed) keep the slow runs
+  short.
+thesis:
+  hysteresis_percent: 12.89
+control_rate_hz: 1000.0
+seed: 0
+quick: false
+nodes:
+  reference_generator:
+    kind: triangle
+    unit: V
+    amplitude: 75.0
+    offset: 75.0
+    frequency_hz: 0.5
+    cycles: 3
+  pi_controller:
+    mode: open_loop
+  hysteresis_analyzer:
+    input_signal: piezo_voltage
+    hysteresis_limit_percent: 100.0
+    stroke_limit_m: 0.001
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  min: 10.26
+  source: Table 15 band, low end
+- metric: hysteresis_percent
+  max: 14.97
+  source: Table 15 band, high end

@@ -1,0 +1,1 @@
+"""The physics, compensator, controller, signals and metrics: numpy/scipy only, no rclpy."""

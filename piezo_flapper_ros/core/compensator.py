@@ -1,0 +1,86 @@
+"""Inverse Bouc-Wen feedforward in Rakotondrabe's inverse multiplicative structure.
+
+    V = (y_ref + ĥ) / d,   ĥ = the Bouc-Wen state driven by V itself
+
+(thesis Section 3.4.5, ref. [34]). ĥ depends on the V it produces, so each step solves
+d·V − ĥ(V) = y_ref exactly for V (a monotone scalar equation while d > 2AB/(B+C),
+the forward map's smallest slope; Newton with a bracket). Solving it rather than using
+last step's ĥ removes the one-sample lag, so compensator ∘ model is the identity.
+
+The displacement reference is at the flapper's nozzle point; the Bouc-Wen model gives the
+APA's free stroke. `stroke_gain` (flapper metres per free-stroke metre: the stiffness
+coupling times the lever, docs/model.md) converts one to the other.
+"""
+
+import math
+
+from .bouc_wen import BoucWenParams, h_step, slope_dh_dv
+
+
+class InverseBoucWen:
+    """Feedforward voltage for a wanted displacement, clamped to the amplifier's range."""
+
+    def __init__(self, params=None, stroke_gain=1.0, v_min=-20.0, v_max=150.0):
+        self.params = params or BoucWenParams()
+        problem = self.params.invertibility_problem()
+        if problem:
+            raise ValueError(problem)
+        if not (stroke_gain > 0.0 and math.isfinite(stroke_gain)):
+            raise ValueError('stroke_gain must be a positive finite number')
+        if not v_min < v_max:
+            raise ValueError('v_min must be below v_max')
+        self.stroke_gain = float(stroke_gain)
+        self.v_min = float(v_min)
+        self.v_max = float(v_max)
+        self.v = 0.0
+        self.h = 0.0
+
+    def set_params(self, params):
+        """Swap the model live; the state carries over so the output does not jump."""
+        problem = params.invertibility_problem()
+        if problem:
+            raise ValueError(problem)
+        self.params = params
+
+    def reset(self, v0=0.0, h0=0.0):
+        self.v = float(v0)
+        self.h = float(h0)
+
+    def model_output(self):
+        """Displacement (m, nozzle point) the model predicts for the current voltage."""
+        return self.stroke_gain * (self.params.d * self.v - self.h)
+
+    def step(self, y_ref):
+        """Return the voltage for the displacement reference y_ref (metres)."""
+        if not math.isfinite(y_ref):
+            raise ValueError('non-finite displacement reference')
+        p = self.params
+        target = y_ref / self.stroke_gain
+        v0, h0 = self.v, self.h
+
+        def residual(v):
+            return p.d * v - h_step(p, h0, v - v0) - target
+
+        lo, hi = self.v_min, self.v_max
+        r_lo, r_hi = residual(lo), residual(hi)
+        if r_lo >= 0.0:
+            v = lo
+        elif r_hi <= 0.0:
+            v = hi
+        else:
+            v = min(max(v0 + (target - (p.d * v0 - h0)) / p.d, lo), hi)
+            for _ in range(50):
+                r = residual(v)
+                if r > 0.0:
+                    hi = v
+                else:
+                    lo = v
+                if abs(r) <= 1e-15 or hi - lo <= 1e-12:
+                    break
+                h = h_step(p, h0, v - v0)
+                slope = p.d - slope_dh_dv(p, h, v - v0)
+                nxt = v - r / slope if slope > 0.0 else 0.5 * (lo + hi)
+                v = nxt if lo < nxt < hi else 0.5 * (lo + hi)
+        self.h = h_step(p, h0, v - v0)
+        self.v = v
+        return v

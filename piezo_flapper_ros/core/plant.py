@@ -1,0 +1,247 @@
+"""The simulated actuator: amplifier → Bouc-Wen stack → APA + flapper dynamics → sensors.
+
+Signal path per internal sub-step (docs/model.md has the choices and their sources):
+
+1. Amplifier (LA75C, Section 3.6): the command is the wanted piezo voltage (amplifier
+   input × gain 20), clamped to −20…+150 V, followed by a first-order bandwidth and a
+   slew limit I_max/C = 2.4 A / 1.55 µF (Table 6). In charge mode (Section 4.3, Table 17)
+   the stack sees charge drive above a DC-stabilisation corner: the hysteresis is cut to
+   `charge_hysteresis_factor` of the voltage-drive value there, full below it.
+2. Bouc-Wen (Eq. 3.15/3.16) driven by the piezo voltage: the free stroke x_free = d·V − h.
+3. APA + flapper (Eq. 3.17-3.20): one second-order mode at the measured 1645 Hz
+   (Section 3.7), static gain the stiffness coupling K_APA/(K_APA+K_flapper) of Section
+   3.5.2, integrated exactly for a piecewise-constant input (discretised state space).
+4. The nozzle point moves lever = d_f/d_p (Table 13) times the APA tip.
+5. Sensors: strain gauge on the APA (calibrated to flapper-point metres), laser on the
+   flapper, each with its own sample rate, seeded Gaussian noise and quantisation.
+"""
+
+from dataclasses import dataclass, field, replace
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+from . import design, thesis
+from .bouc_wen import BoucWenParams, h_step
+
+AMPLIFIER_MODES = ('voltage', 'charge')
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """All settings of the simulated plant, SI units, thesis defaults (docs/model.md)."""
+
+    bouc_wen: BoucWenParams = field(default_factory=BoucWenParams)
+    # Section 3.7: the assembled fundamental mode measured by chirp.
+    mode_hz: float = thesis.ASSEMBLY_MODE_HZ
+    # Table 11: b/(2·sqrt(k·m)) = 150/(2·sqrt(50e6·0.0038)) = 0.172 (docs/model.md).
+    damping_ratio: float = (thesis.T11_DAMPING_NS_PER_M
+                            / (2.0 * math.sqrt(thesis.T11_STIFFNESS_N_PER_M * thesis.T11_MASS_KG)))
+    # Section 3.5.2: K_APA/(K_APA + K_flapper), from the design module.
+    coupling: float = design.flapper_coupling(thesis.K_APA_N_PER_M, thesis.K_FLAPPER_N_PER_M)
+    # Table 13: d_f/d_p.
+    lever: float = design.lever_ratio(thesis.FLAPPER_DF_M, thesis.FLAPPER_DP_M)
+    amplifier_mode: str = 'voltage'
+    v_min: float = thesis.AMP_OUTPUT_MIN_V
+    v_max: float = thesis.AMP_OUTPUT_MAX_V
+    slew_v_per_s: float = thesis.AMP_SLEW_V_PER_S
+    # Full-power bandwidth of the current-limited LA75C at 170 V p-p: slew/(π·170 V).
+    amp_bandwidth_hz: float = thesis.AMP_SLEW_V_PER_S / (math.pi * 170.0)
+    # Charge drive: hysteresis left above the corner (literature: 80-90 % less; the
+    # value and corner are fitted to Table 17 in docs/model.md).
+    charge_hysteresis_factor: float = 0.05
+    charge_corner_hz: float = 0.1
+    internal_rate_hz: float = 100e3
+    strain_gauge_rate_hz: float = 0.0        # 0: sampled every control step
+    laser_rate_hz: float = thesis.LASER_RATE_HZ
+    # Section 3.7: "noise amplitude ... in a range of 0.1 microns", read as a 3-sigma peak.
+    strain_gauge_noise_m: float = thesis.SENSOR_NOISE_M / 3.0
+    laser_noise_m: float = thesis.SENSOR_NOISE_M / 3.0
+    # Table 6: 1 nm resolution of the APA; the ILD2300 resolves better than the noise.
+    strain_gauge_quantum_m: float = 1e-9
+    laser_quantum_m: float = 1e-9
+    seed: int = 0
+
+    @property
+    def stroke_gain(self):
+        """Static nozzle-point metres per metre of free stroke: coupling × lever."""
+        return self.coupling * self.lever
+
+    def problems(self):
+        """Return the reasons these settings are unusable (empty when fine)."""
+        out = list(self.bouc_wen.problems())
+        positive = ('mode_hz', 'coupling', 'lever', 'slew_v_per_s', 'amp_bandwidth_hz',
+                    'internal_rate_hz', 'charge_corner_hz')
+        for name in positive:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                out.append(f'{name} must be a positive finite number')
+        for name in ('damping_ratio', 'strain_gauge_rate_hz', 'laser_rate_hz',
+                     'strain_gauge_noise_m', 'laser_noise_m', 'strain_gauge_quantum_m',
+                     'laser_quantum_m', 'charge_hysteresis_factor'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                out.append(f'{name} must be a finite number >= 0')
+        if not self.v_min < self.v_max:
+            out.append(f'voltage limits must be ordered: v_min {self.v_min} < v_max {self.v_max}')
+        if self.amplifier_mode not in AMPLIFIER_MODES:
+            out.append(f'amplifier_mode must be one of {", ".join(AMPLIFIER_MODES)}')
+        if self.charge_hysteresis_factor > 1.0:
+            out.append('charge_hysteresis_factor must be <= 1')
+        return out
+
+
+def discretise_mode(wn, zeta, dt):
+    """Exact ZOH discretisation of x'' + 2ζωx' + ω²x = ω²u: returns (Φ, Γ) as 2×2, 2."""
+    a = np.array([[0.0, 1.0], [-wn * wn, -2.0 * zeta * wn]])
+    b = np.array([0.0, wn * wn])
+    m = np.zeros((3, 3))
+    m[:2, :2] = a * dt
+    m[:2, 2] = b * dt
+    e = expm(m)
+    return e[:2, :2], e[:2, 2]
+
+
+class Sensor:
+    """Sample-and-hold sensor with seeded Gaussian noise and quantisation."""
+
+    def __init__(self, rate_hz, noise, quantum, rng):
+        self.period = 1.0 / rate_hz if rate_hz > 0.0 else 0.0
+        self.noise = noise
+        self.quantum = quantum
+        self.rng = rng
+        self.next_t = 0.0
+        self.value = 0.0
+
+    def sample(self, t, x):
+        """Return the reading at time t of true value x (held between sample instants)."""
+        # Tolerance: sample instants on the control grid must not be missed by rounding.
+        if self.period == 0.0 or t >= self.next_t - 1e-12:
+            v = x + (self.rng.standard_normal() * self.noise if self.noise > 0.0 else 0.0)
+            if self.quantum > 0.0:
+                v = round(v / self.quantum) * self.quantum
+            self.value = v
+            if self.period > 0.0:
+                self.next_t = (math.floor(t / self.period + 1e-9) + 1.0) * self.period
+        return self.value
+
+
+@dataclass
+class PlantOutput:
+    """One control step's worth of plant signals (SI units)."""
+
+    v_piezo: float      # V across the stack at the end of the step
+    x_apa: float        # m, APA tip (loaded by the flapper)
+    x_flapper: float    # m, nozzle point (true)
+    strain_gauge: float  # m, strain-gauge reading, flapper-point calibrated
+    laser: float        # m, laser reading at the nozzle point
+
+
+class Plant:
+    """The actuator simulator. step(command, dt) advances one control period."""
+
+    def __init__(self, params=None):
+        self.params = params or PlantParams()
+        bad = self.params.problems()
+        if bad:
+            raise ValueError('plant parameters: ' + '; '.join(bad))
+        self._cache = {}
+        self.reset()
+
+    def reset(self):
+        p = self.params
+        rng = np.random.default_rng(p.seed)
+        # Independent streams so changing one sensor's rate leaves the other's noise alone.
+        sg_rng, laser_rng = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(2))
+        self.strain_gauge = Sensor(p.strain_gauge_rate_hz, p.strain_gauge_noise_m,
+                                   p.strain_gauge_quantum_m, sg_rng)
+        self.laser = Sensor(p.laser_rate_hz, p.laser_noise_m, p.laser_quantum_m, laser_rng)
+        self.t = 0.0
+        self.v = 0.0          # amplifier output, V
+        self.h = 0.0          # Bouc-Wen state, m
+        self.h_lp = 0.0       # charge mode: slow part of h the DC path still sees
+        self.x = np.zeros(2)  # APA tip [m, m/s]
+        self.output = self._sample()
+
+    def set_params(self, params):
+        """Apply new settings live, keeping the physical state (no jump in position)."""
+        bad = params.problems()
+        if bad:
+            raise ValueError('plant parameters: ' + '; '.join(bad))
+        rates_changed = (params.strain_gauge_rate_hz != self.params.strain_gauge_rate_hz
+                         or params.laser_rate_hz != self.params.laser_rate_hz)
+        self.params = params
+        self._cache.clear()
+        if rates_changed:
+            self.strain_gauge.period = (1.0 / params.strain_gauge_rate_hz
+                                        if params.strain_gauge_rate_hz > 0 else 0.0)
+            self.laser.period = 1.0 / params.laser_rate_hz if params.laser_rate_hz > 0 else 0.0
+        self.strain_gauge.noise = params.strain_gauge_noise_m
+        self.laser.noise = params.laser_noise_m
+
+    def _coefficients(self, dt):
+        key = dt
+        c = self._cache.get(key)
+        if c is None:
+            p = self.params
+            n = max(1, int(math.ceil(dt * p.internal_rate_hz - 1e-9)))
+            ds = dt / n
+            phi, gam = discretise_mode(2.0 * math.pi * p.mode_hz, p.damping_ratio, ds)
+            c = (n, ds, phi[0, 0], phi[0, 1], phi[1, 0], phi[1, 1], gam[0], gam[1],
+                 1.0 - math.exp(-2.0 * math.pi * p.amp_bandwidth_hz * ds),
+                 p.slew_v_per_s * ds,
+                 1.0 - math.exp(-2.0 * math.pi * p.charge_corner_hz * ds))
+            self._cache[key] = c
+        return c
+
+    def step(self, command, dt):
+        """Apply the piezo-voltage command (V) for dt seconds; return the PlantOutput."""
+        if not math.isfinite(command):
+            raise ValueError('non-finite drive command refused')
+        p = self.params
+        n, ds, p00, p01, p10, p11, g0, g1, a_bw, slew, a_lp = self._coefficients(dt)
+        target = min(max(command, p.v_min), p.v_max)
+        bw = p.bouc_wen
+        d = bw.d
+        charge = p.amplifier_mode == 'charge'
+        kappa = p.charge_hysteresis_factor
+        gain = p.coupling
+        v, h, h_lp = self.v, self.h, self.h_lp
+        x0, x1 = float(self.x[0]), float(self.x[1])
+        for _ in range(n):
+            dv = (target - v) * a_bw
+            if dv > slew:
+                dv = slew
+            elif dv < -slew:
+                dv = -slew
+            if dv != 0.0:
+                h = h_step(bw, h, dv)
+                v += dv
+            if charge:
+                h_lp += (h - h_lp) * a_lp
+                h_eff = kappa * h + (1.0 - kappa) * h_lp
+            else:
+                h_lp = h    # so a switch to charge drive starts without a jump
+                h_eff = h
+            u = gain * (d * v - h_eff)
+            x0, x1 = p00 * x0 + p01 * x1 + g0 * u, p10 * x0 + p11 * x1 + g1 * u
+        self.v, self.h, self.h_lp = v, h, h_lp
+        self.x[0], self.x[1] = x0, x1
+        self.t += dt
+        self.output = self._sample()
+        return self.output
+
+    def _sample(self):
+        p = self.params
+        x_apa = float(self.x[0])
+        x_f = p.lever * x_apa
+        # The SG75 conditioner is calibrated so the strain gauge reads flapper-point metres.
+        return PlantOutput(self.v, x_apa, x_f,
+                           self.strain_gauge.sample(self.t, p.lever * x_apa),
+                           self.laser.sample(self.t, x_f))
+
+
+def with_bouc_wen(params, **changes):
+    """Return PlantParams with some Bouc-Wen fields changed."""
+    return replace(params, bouc_wen=replace(params.bouc_wen, **changes))

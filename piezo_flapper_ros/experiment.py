@@ -1,0 +1,168 @@
+"""experiment: run one scenario over the real node graph, record it, analyse the bag.
+
+    ros2 run piezo_flapper_ros experiment config/scenarios/table16_10hz_pi_comp.yaml --out out/
+    experiment <scenario.yaml> --out <dir> [--processes] [--timeout S]
+
+No launch file: the runner starts the five nodes itself (composed in one process, or one
+process each with --processes), waits for the whole graph, records every topic into
+<out>/<name>/bag, starts the held plant over its parameter service, runs the scenario in
+simulated time, stops everything and analyses the bag into report.json/report.md/plots.
+Exit status: 0 all checks pass, 1 a check failed, 2 bad input, 3 the run failed.
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+from . import scenario as scn
+from .graph import Client, Collector, Graph, graph_parameters, run_lockstep
+
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUN_FAILED = 0, 1, 2, 3
+
+
+def _reference(params):
+    from .nodes.reference_generator import reference_from, SPECS
+    values = {s.name: s.default for s in SPECS}
+    values.update(params.get('reference_generator', {}))
+    return reference_from(values)
+
+
+def prepare(sc):
+    """Per-node parameters and run settings for a scenario (no ROS needed)."""
+    nodes = scn.node_parameters(sc)
+    try:
+        ref = _reference(nodes)
+    except ValueError as e:
+        raise scn.ScenarioError(f'{os.path.basename(sc.path)}: nodes.reference_generator: '
+                                f'{e}') from None
+    plant = nodes.setdefault('plant_simulator', {})
+    plant.setdefault('duration_s', float(ref.duration))
+    analyzer = nodes.setdefault('hysteresis_analyzer', {})
+    if ref.period is not None:
+        analyzer.setdefault('period_s', float(ref.period))
+    else:
+        # Not periodic: one "cycle" spans the run, so the online analyzer stays quiet.
+        analyzer.setdefault('period_s', float(ref.duration) * 2.0)
+    params = graph_parameters(nodes, sc.control_rate_hz, sc.time_mode, listeners=1)
+    analysis = dict(sc.analysis)
+    analysis.setdefault('period_s', analyzer['period_s'])
+    analysis.setdefault('input_signal', analyzer.get('input_signal', 'reference'))
+    analysis.setdefault('output_signal', analyzer.get('output_signal', 'laser'))
+    analysis.setdefault('sample_rate_hz', analyzer.get('sample_rate_hz', 1000.0))
+    analysis.setdefault('duration_s', float(ref.duration))
+    analysis.setdefault('reference_kind', ref.kind)
+    if ref.kind == 'step':
+        analysis.setdefault('t_step', float(ref.t_step))
+    return params, analysis, ref
+
+
+def evaluate_checks(checks, report):
+    """Each scenario check against the report: name, limit, measured, passed, source."""
+    out = []
+    for c in checks:
+        value = report.get(c['metric'])
+        if isinstance(value, dict):
+            value = value.get('mean')
+        measured = float(value) if isinstance(value, (int, float)) else math.nan
+        kind, limit = ('max', c['max']) if 'max' in c else ('min', c['min'])
+        passed = math.isfinite(measured) and (measured <= limit if kind == 'max'
+                                              else measured >= limit)
+        out.append({'metric': c['metric'], kind: limit, 'measured': measured,
+                    'passed': bool(passed), 'source': c.get('source', '')})
+    return out
+
+
+def run(sc, out_dir, processes=False, timeout=None, log=print):
+    """Run one scenario; return its report dict (also written to <out_dir>/<name>/)."""
+    from .bag.analysis import analyze_bag
+    from .bag.recorder import BagRecorder, snapshot_parameters
+
+    params, analysis, ref = prepare(sc)
+    run_dir = os.path.join(out_dir, sc.name)
+    bag_path = os.path.join(run_dir, 'bag')
+    if os.path.lexists(bag_path):
+        raise scn.ScenarioError(f'{bag_path} exists already; not overwriting it')
+    os.makedirs(run_dir, exist_ok=True)
+    steps = int(round(ref.duration * sc.control_rate_hz))
+    dt_ns = int(round(1e9 / sc.control_rate_hz))
+    # Generous: the slowest mode measured here runs ~300 steps/s.
+    timeout = timeout or max(120.0, steps / 100.0)
+    client = Client(f'experiment_{os.getpid()}')
+    graph = Graph(params, processes=processes, log_dir=run_dir if processes else None)
+    recorder = None
+    t_wall = time.monotonic()
+    try:
+        graph.start()
+        collector = Collector(client, '', ('measurement',))
+        client.wait_for_graph(graph, timeout=60.0)
+        parameters = snapshot_parameters(client, [graph.fq(n) for n in graph.nodes])
+        recorder = BagRecorder(client.node, bag_path,
+                               run_info={'scenario': sc.as_dict(), 'analysis': analysis,
+                                         'processes': processes},
+                               parameters=parameters)
+        run_lockstep(client, graph, steps * dt_ns, collector, timeout)
+        # Let the last messages of the other topics (drive, analysis) reach the bag.
+        client.spin_until(lambda: False, 0.5)
+    finally:
+        graph.stop()
+        if recorder is not None:
+            recorder.close()
+        client.close()
+    wall = time.monotonic() - t_wall
+    report = analyze_bag(bag_path, run_dir)
+    report['scenario'] = sc.name
+    report['reproduces'] = sc.reproduces
+    report['thesis'] = sc.thesis
+    report['checks'] = evaluate_checks(sc.checks, report)
+    report['wall_time_s'] = wall
+    report['simulated_time_s'] = float(ref.duration)
+    report['steps'] = steps
+    report['processes'] = processes
+    with open(os.path.join(run_dir, 'report.json'), 'w') as f:
+        json.dump(report, f, indent=2, sort_keys=True, default=_json_default)
+    return report
+
+
+def _json_default(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
+
+
+def summary_line(report):
+    checks = report.get('checks', [])
+    verdict = 'PASS' if all(c['passed'] for c in checks) else 'FAIL'
+    parts = [f"{c['metric']} {c['measured']:.4g} ({'<=' if 'max' in c else '>='} "
+             f"{c.get('max', c.get('min'))})" for c in checks]
+    return (f"{report['scenario']}: {verdict} " + ', '.join(parts)
+            + f" [{report['steps']} steps, {report['wall_time_s']:.1f} s wall]")
+
+
+def main(argv=None):
+    from rclpy.utilities import remove_ros_args
+    argv = remove_ros_args(sys.argv if argv is None else ['experiment'] + list(argv))[1:]
+    ap = argparse.ArgumentParser(prog='experiment', description=__doc__.split('\n')[0])
+    ap.add_argument('scenario', help='scenario YAML file (config/scenarios/)')
+    ap.add_argument('--out', required=True, help='output folder; the run goes in <out>/<name>')
+    ap.add_argument('--processes', action='store_true',
+                    help='one process per node instead of all composed in this one')
+    ap.add_argument('--timeout', type=float, default=None, help='wall-time limit of the run, s')
+    args = ap.parse_args(argv)
+    try:
+        sc = scn.load(args.scenario)
+        report = run(sc, args.out, args.processes, args.timeout)
+    except scn.ScenarioError as e:
+        print(f'experiment: {e}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (TimeoutError, RuntimeError) as e:
+        print(f'experiment: run failed: {e}', file=sys.stderr)
+        return EXIT_RUN_FAILED
+    print(summary_line(report))
+    return EXIT_OK if all(c['passed'] for c in report['checks']) else EXIT_CHECK_FAILED
+
+
+if __name__ == '__main__':
+    sys.exit(main())

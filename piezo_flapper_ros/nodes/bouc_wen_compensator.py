@@ -1,0 +1,85 @@
+"""bouc_wen_compensator: inverse Bouc-Wen feedforward voltage for each displacement reference.
+
+Subscribes `reference` (position, m), publishes `feedforward` stamped like the reference:
+position = the displacement it inverted (m), effort = the voltage (V). The model's state
+carries over a live parameter change, so retuning A, B, C or d does not jump the output;
+a change that breaks invertibility (d > 2AB/(B+C)) is refused with that reason.
+"""
+
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from .common import (entry, joint_state, lockstep_publisher, lockstep_subscription, Param,
+                     ParameterSet, run_node, stamp_to_ns)
+from .plant_simulator import MODEL_SPECS
+from ..core.bouc_wen import BoucWenParams
+from ..core.compensator import InverseBoucWen
+from ..core.plant import PlantParams
+
+_P = PlantParams()
+_MODEL = {s.name: s for s in MODEL_SPECS}
+
+SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen_d',
+                             'bouc_wen_n', 'v_min', 'v_max')] + [
+    Param('stroke_gain', _P.stroke_gain, 'Flapper-point metres per metre of free stroke '
+          '(coupling x lever)', 'm/m', 'Section 3.5.2 x Table 13: 0.685 x 0.8', min=1e-3,
+          max=10.0),
+]
+
+
+def compensator_params(values):
+    return BoucWenParams(values['bouc_wen_A'], values['bouc_wen_B'], values['bouc_wen_C'],
+                         values['bouc_wen_d'], values['bouc_wen_n'])
+
+
+class BoucWenCompensator(Node):
+
+    def __init__(self, **kwargs):
+        super().__init__('bouc_wen_compensator', **kwargs)
+        self.params = ParameterSet(self, SPECS, self._validate, self._apply)
+        v = self.params.values
+        self.inverse = InverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
+                                      v['v_max'])
+        self.last_ns = None
+        self.last_msg = None
+        self.rejected = 0
+        self.pub = lockstep_publisher(self, JointState, 'feedforward')
+        lockstep_subscription(self, JointState, 'reference', self._on_reference)
+
+    def _validate(self, merged):
+        if merged['v_min'] >= merged['v_max']:
+            return f'v_min must be below v_max (got {merged["v_min"]} >= {merged["v_max"]})'
+        return compensator_params(merged).invertibility_problem()
+
+    def _apply(self, changed):
+        v = self.params.values
+        self.inverse.set_params(compensator_params(v))
+        self.inverse.stroke_gain = v['stroke_gain']
+        self.inverse.v_min, self.inverse.v_max = v['v_min'], v['v_max']
+
+    def _on_reference(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if self.last_ns is not None and t_ns <= self.last_ns:
+            if t_ns == self.last_ns and self.last_msg is not None:
+                self.pub.publish(self.last_msg)
+            else:
+                self.rejected += 1
+            return
+        y = entry(msg, 'reference', 'position')
+        try:
+            v = self.inverse.step(y)
+        except ValueError:
+            self.rejected += 1
+            return
+        self.last_ns = t_ns
+        self.last_msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
+        self.pub.publish(self.last_msg)
+
+
+def main(args=None):
+    run_node(BoucWenCompensator, args)
+
+
+if __name__ == '__main__':
+    main()

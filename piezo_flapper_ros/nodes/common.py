@@ -1,0 +1,215 @@
+"""What every node shares: one way to declare, validate and apply parameters, messages, QoS.
+
+Parameters are declared from `Param` specs with a full ParameterDescriptor (description
+with unit and source, range, read_only). The on-set callback checks only the parameters
+this node owns, merges the proposed batch with the current values and asks the node's
+`validate(merged)` for cross-parameter rules; the post-set callback hands the applied
+values to the node's `apply(changed)`. Nothing is applied in on-set, so a refused set
+leaves every value as it was.
+"""
+
+from dataclasses import dataclass
+import math
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+
+# Lockstep topics: reliable (a drop would stall the loop), keep-last deep enough (1 s at
+# 10 kHz) that a recorder or analyzer running behind the loop loses nothing.
+LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+
+
+def lockstep_publisher(node, msg_type, topic):
+    """Create a reliable publisher without the default QoS-event handlers.
+
+    Each event handler is one more entity the SingleThreadedExecutor re-adds to its wait
+    set on every wake-up; on the lockstep path that costs more than the message itself
+    (docs/performance.md).
+    """
+    return node.create_publisher(msg_type, topic, LOCKSTEP_QOS,
+                                 event_callbacks=PublisherEventCallbacks(
+                                     use_default_callbacks=False))
+
+
+def lockstep_subscription(node, msg_type, topic, callback):
+    """Create a reliable subscription without the default QoS-event handlers."""
+    return node.create_subscription(msg_type, topic, callback, LOCKSTEP_QOS,
+                                    event_callbacks=SubscriptionEventCallbacks(
+                                        use_default_callbacks=False))
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: default, unit, source and the limits a set must respect."""
+
+    name: str
+    default: object
+    description: str
+    unit: str = ''
+    source: str = ''
+    min: float = None
+    max: float = None
+    read_only: bool = False
+    choices: tuple = ()
+
+    def descriptor(self):
+        text = self.description
+        if self.unit:
+            text += f' [{self.unit}]'
+        constraints = []
+        if self.source:
+            constraints.append(f'source: {self.source}')
+        if self.choices:
+            constraints.append('one of: ' + ', '.join(map(str, self.choices)))
+        d = ParameterDescriptor(name=self.name, description=text, read_only=self.read_only,
+                                additional_constraints='; '.join(constraints))
+        if self.min is not None or self.max is not None:
+            if isinstance(self.default, bool):
+                pass
+            elif isinstance(self.default, int):
+                d.integer_range = [IntegerRange(
+                    from_value=int(self.min if self.min is not None else -2**63),
+                    to_value=int(self.max if self.max is not None else 2**63 - 1), step=0)]
+            else:
+                d.floating_point_range = [FloatingPointRange(
+                    from_value=float(self.min if self.min is not None else -math.inf),
+                    to_value=float(self.max if self.max is not None else math.inf), step=0.0)]
+        return d
+
+
+class ParameterSet:
+    """Declare `specs` on `node`, validate through `validate`, apply through `apply`.
+
+    validate(merged: dict) -> str (a reason to refuse, '' to accept);
+    apply(changed: dict) -> None, called after the values are stored.
+    """
+
+    def __init__(self, node, specs, validate=None, apply=None):
+        self.node = node
+        self.specs = {s.name: s for s in specs}
+        self._validate = validate
+        self._apply = apply
+        self._ready = False
+        for s in specs:
+            node.declare_parameter(s.name, s.default, s.descriptor())
+        self.values = {name: node.get_parameter(name).value for name in self.specs}
+        problem = self._validate(dict(self.values)) if self._validate else ''
+        if problem:
+            raise ValueError(f'{node.get_name()}: invalid parameters at start: {problem}')
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._post_set)
+        self._ready = True
+
+    def __getitem__(self, name):
+        return self.values[name]
+
+    def _on_set(self, params):
+        mine = [p for p in params if p.name in self.specs]
+        if not mine:
+            return SetParametersResult(successful=True)
+        merged = dict(self.values)
+        for p in mine:
+            spec = self.specs[p.name]
+            value = p.value
+            if isinstance(value, float) and not math.isfinite(value):
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name}: value must be finite')
+            if spec.choices and value not in spec.choices:
+                allowed = ', '.join(map(str, spec.choices))
+                return SetParametersResult(
+                    successful=False, reason=f'{p.name}: {value!r} is not one of {allowed}')
+            merged[p.name] = value
+        problem = self._validate(merged) if self._validate else ''
+        if problem:
+            return SetParametersResult(successful=False, reason=problem)
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, params):
+        changed = {p.name: p.value for p in params if p.name in self.specs}
+        if not changed:
+            return
+        self.values.update(changed)
+        if self._apply and self._ready:
+            self._apply(changed)
+
+
+def stamp_to_ns(stamp):
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def ns_to_stamp(msg_stamp, ns):
+    msg_stamp.sec, msg_stamp.nanosec = divmod(int(ns), 1_000_000_000)
+    return msg_stamp
+
+
+def joint_state(ns, names, position=(), effort=()):
+    """Build a stamped JointState with one named entry per signal (metres / volts)."""
+    m = JointState()
+    ns_to_stamp(m.header.stamp, ns)
+    m.name = list(names)
+    m.position = [float(x) for x in position]
+    m.effort = [float(x) for x in effort]
+    return m
+
+
+def entry(msg, name, field):
+    """Return msg.<field>[index of name], or nan when absent or malformed."""
+    try:
+        i = msg.name.index(name)
+        values = getattr(msg, field)
+        if len(values) != len(msg.name):
+            return math.nan
+        return float(values[i])
+    except (ValueError, IndexError):
+        return math.nan
+
+
+def make_executor(context=None):
+    """Return the executor nodes spin in: SingleThreadedExecutor unless PFR_EXECUTOR=events.
+
+    EventsExecutor (rclpy.experimental, new in Kilted) moves topics faster, but with
+    rclpy 9.1.2 here the parameter services of a node spun by it stopped answering after
+    the first call (docs/performance.md), and live tuning over those services is a
+    requirement; it stays available for topic-only benchmarks. Never
+    MultiThreadedExecutor: it stalls on this kind of machine
+    (shared/notes/rclpy-performance.md).
+    """
+    import os
+    if os.environ.get('PFR_EXECUTOR', 'single') == 'events':
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except ImportError:
+            pass
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
+
+
+def run_node(node_cls, args=None):
+    """Run a node as main(): init, spin, shut down cleanly on Ctrl-C or SIGTERM."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_cls()
+        executor = make_executor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as e:
+        # A bad parameter file or --ros-args value: one line, no traceback.
+        import sys
+        print(f'{node_cls.__name__}: {e}', file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,146 @@
+"""hysteresis_analyzer: per-cycle hysteresis, tracking error and stroke, checked against limits.
+
+Pairs `measurement`, `reference` and `drive` by stamp and feeds the core's CycleAnalyzer
+(the same code the offline bag analysis runs). At the end of each reference cycle it
+publishes `analysis` (JointState, one named entry per figure, value in `position`:
+percent for *_percent, metres for the rest) and `diagnostics` (WARN when a limit is
+exceeded, with a logged warning).
+"""
+
+import math
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from .common import (entry, joint_state, lockstep_subscription, ns_to_stamp,
+                     Param, ParameterSet, run_node, stamp_to_ns)
+from ..core import thesis
+from ..core.metrics import CycleAnalyzer
+
+FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
+           'max_tracking_error', 'rms_tracking_error', 'peak_to_peak')
+
+SPECS = [
+    Param('period_s', 1.0, 'Reference period: one analysis per period', 's',
+          'Table 16: 1/f', min=1e-5, max=1e6, read_only=True),
+    Param('input_signal', 'reference', 'Input axis of the loop', '', 'Section 4.3',
+          choices=('reference', 'drive', 'piezo_voltage'), read_only=True),
+    Param('output_signal', 'laser', 'Output axis of the loop', '',
+          'Section 4.3: the laser on the flapper', choices=('laser', 'strain_gauge'),
+          read_only=True),
+    Param('sample_rate_hz', thesis.LASER_RATE_HZ, 'Analyse the samples on this grid only (0: '
+          'every step): the laser is sampled and held at its own rate', 'Hz',
+          'Section 1.4: laser at 1000 Hz for the position tests', min=0.0, max=1e6,
+          read_only=True),
+    Param('hysteresis_limit_percent', thesis.SPEC_HYSTERESIS_PERCENT, 'Hysteresis limit',
+          '%', 'Table 5: < 3 %', min=0.0, max=100.0),
+    Param('tracking_limit_m', 0.0, 'Max tracking error limit (0: not checked)', 'm', '',
+          min=0.0, max=1e-3),
+    Param('stroke_limit_m', 2.0 * thesis.SPEC_STROKE_M, 'Largest peak-to-peak stroke allowed',
+          'm', 'Table 5: +-15 um', min=0.0, max=1e-3),
+]
+
+
+class HysteresisAnalyzer(Node):
+
+    def __init__(self, **kwargs):
+        super().__init__('hysteresis_analyzer', **kwargs)
+        self.params = ParameterSet(self, SPECS)
+        self.cycles = CycleAnalyzer(self.params['period_s'])
+        rate = self.params['sample_rate_hz']
+        self.grid_ns = int(round(1e9 / rate)) if rate > 0.0 else 0
+        self.t0_ns = None
+        self.last_ns = -1           # stamp of the last sample analysed
+        self.meas = {}
+        self.inputs = {}
+        self.refs = {}
+        self.results = []
+        self.pub = self.create_publisher(JointState, 'analysis', 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
+        lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
+        lockstep_subscription(self, JointState, 'reference', self._on_reference)
+        if self.params['input_signal'] == 'drive':
+            lockstep_subscription(self, JointState, 'drive', self._on_drive)
+
+    def _on_measurement(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if self.t0_ns is None:
+            # Simulated time starts at 0 with the run; on the wall clock the first sample
+            # is the origin (the reference generator counts from it too).
+            self.t0_ns = 0 if self.get_parameter('use_sim_time').value else t_ns
+        if t_ns <= self.last_ns:
+            return      # a re-sent step: already analysed
+        y = entry(msg, self.params['output_signal'], 'position')
+        v = entry(msg, self.params['output_signal'], 'effort')
+        if not math.isfinite(y):
+            return
+        self.meas[t_ns] = y
+        if self.params['input_signal'] == 'piezo_voltage':
+            self.inputs[t_ns] = v
+        self._drain()
+
+    def _on_reference(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        x = entry(msg, 'reference', 'position')
+        self.refs[t_ns] = x
+        if self.params['input_signal'] == 'reference':
+            self.inputs[t_ns] = x if math.isfinite(x) else entry(msg, 'reference', 'effort')
+        self._drain()
+
+    def _on_drive(self, msg):
+        self.inputs[stamp_to_ns(msg.header.stamp)] = entry(msg, 'drive', 'effort')
+        self._drain()
+
+    def _drain(self):
+        for t_ns in sorted(self.meas):
+            if t_ns not in self.inputs:
+                break
+            x = self.inputs.pop(t_ns)
+            y = self.meas.pop(t_ns)
+            self.last_ns = t_ns
+            r = self.refs.get(t_ns, math.nan)
+            for k in [k for k in self.refs if k <= t_ns]:
+                del self.refs[k]
+            on_grid = self.grid_ns == 0 or (t_ns - self.t0_ns) % self.grid_ns == 0
+            if on_grid and math.isfinite(x):
+                t = (t_ns - self.t0_ns) * 1e-9
+                for res in self.cycles.add(t, x, y, r if math.isfinite(r) else None):
+                    self._report(res, t_ns)
+        for k in [k for k in self.inputs if self.meas and k < min(self.meas)]:
+            del self.inputs[k]
+
+    def _report(self, res, t_ns):
+        self.results.append(res)
+        values = (res.index, res.hysteresis_percent, res.hysteresis_input_axis_percent,
+                  res.max_tracking_error, res.rms_tracking_error, res.peak_to_peak)
+        self.pub.publish(joint_state(t_ns, FIGURES, values))
+        problems = []
+        if res.hysteresis_percent > self.params['hysteresis_limit_percent']:
+            problems.append(f'hysteresis {res.hysteresis_percent:.2f} % > '
+                            f'{self.params["hysteresis_limit_percent"]:.2f} %')
+        lim = self.params['tracking_limit_m']
+        if lim > 0.0 and res.max_tracking_error > lim:
+            problems.append(f'tracking error {res.max_tracking_error * 1e6:.3f} um > '
+                            f'{lim * 1e6:.3f} um')
+        if res.peak_to_peak > self.params['stroke_limit_m']:
+            problems.append(f'stroke {res.peak_to_peak * 1e6:.2f} um > '
+                            f'{self.params["stroke_limit_m"] * 1e6:.2f} um')
+        arr = DiagnosticArray()
+        ns_to_stamp(arr.header.stamp, t_ns)
+        st = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id='analysis')
+        st.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        st.message = '; '.join(problems) or f'cycle {res.index} within limits'
+        st.values = [KeyValue(key=k, value=repr(float(v))) for k, v in zip(FIGURES, values)]
+        arr.status = [st]
+        self.diag_pub.publish(arr)
+        if problems:
+            self.get_logger().warning(f'cycle {res.index}: ' + '; '.join(problems))
+
+
+def main(args=None):
+    run_node(HysteresisAnalyzer, args)
+
+
+if __name__ == '__main__':
+    main()

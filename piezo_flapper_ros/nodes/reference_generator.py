@@ -1,0 +1,132 @@
+"""reference_generator: the displacement (or voltage) reference, one sample per control step.
+
+Driven by the plant's `measurement`: for the sample stamped t_k it publishes the reference
+for t_k (if not sent yet) and for t_k + 1/control_rate_hz, one step ahead, so the reference
+is already at the controller when the next measurement arrives (a step then needs only
+the two hops plant → controller → plant). Time is counted from the first measurement.
+"""
+
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from .common import (joint_state, lockstep_publisher, lockstep_subscription, Param,
+                     ParameterSet, run_node, stamp_to_ns)
+from ..core import thesis
+from ..core.signals import make_reference
+
+KINDS = ('sine', 'triangle', 'ramp', 'step', 'chirp')
+
+SPECS = [
+    Param('kind', 'sine', 'Reference waveform', '', 'Sections 4.2-4.4', choices=KINDS),
+    Param('unit', 'm', "'m': displacement at the flapper; 'V': piezo voltage (open loop)", '',
+          'REP 103', choices=('m', 'V')),
+    Param('amplitude', 7.5e-6, 'Amplitude (half peak-to-peak) of sine/triangle/chirp; step '
+          'height', 'm or V', 'Table 16: 0-15 um', min=-200.0, max=200.0),
+    Param('offset', 7.5e-6, 'Offset (sine/triangle: mean; step/chirp: start value)', 'm or V',
+          'Table 16: 0-15 um', min=-200.0, max=200.0),
+    Param('frequency_hz', 1.0, 'Sine/triangle frequency', 'Hz', 'Table 16: 0.05/1/10 Hz',
+          min=1e-4, max=1e4),
+    Param('cycles', 5, 'Number of periods (sine, triangle, ramp)', '', 'Section 4.3: 5 cycles',
+          min=1, max=100000),
+    Param('high', thesis.RAMP_HIGH_INPUT_V * thesis.AMP_GAIN, 'Ramp start/end value', 'm or V',
+          'Fig. 59: 2.5 V at the amplifier input = 50 V at the piezo', min=-200.0, max=200.0),
+    Param('low', 0.0, 'Ramp turning value', 'm or V', 'Fig. 59: 0 V', min=-200.0, max=200.0),
+    Param('leg_s', thesis.RAMP_LEG_S, 'Ramp time for each way', 's', 'Fig. 59: 10 s', min=1e-4,
+          max=1e5),
+    Param('t_step', 0.002, 'Step time', 's', '', min=0.0, max=1e5),
+    Param('duration_s', 0.02, 'Length of a step or chirp run', 's',
+          'Section 4.4: chirp 100 s', min=1e-4, max=1e6),
+    Param('f0_hz', thesis.CHIRP_F0_HZ, 'Chirp start frequency', 'Hz', 'Section 4.4: 0.1 Hz',
+          min=1e-4, max=1e5),
+    Param('f1_hz', thesis.CHIRP_F1_HZ, 'Chirp end frequency', 'Hz',
+          'Section 4.4: 100 Hz; Appendix D: 2000 Hz', min=1e-4, max=1e5),
+    Param('method', 'linear', 'Chirp frequency law', '', '', choices=('linear', 'logarithmic')),
+    Param('control_rate_hz', 10000.0, "Step rate, the same as the plant's: sets the one-step "
+          'lookahead', 'Hz', '', min=10.0, max=1e5, read_only=True),
+]
+
+
+def reference_from(values):
+    """Build the core Reference from the node's parameter values (ValueError if invalid)."""
+    kind = values['kind']
+    common = {'unit': values['unit']}
+    if kind in ('sine', 'triangle'):
+        kw = dict(amplitude=values['amplitude'], offset=values['offset'],
+                  frequency_hz=values['frequency_hz'], cycles=values['cycles'])
+    elif kind == 'ramp':
+        kw = dict(high=values['high'], low=values['low'], leg_s=values['leg_s'],
+                  cycles=values['cycles'])
+    elif kind == 'step':
+        kw = dict(amplitude=values['amplitude'], offset=values['offset'],
+                  t_step=values['t_step'], duration=values['duration_s'])
+    else:
+        kw = dict(amplitude=values['amplitude'], offset=values['offset'],
+                  f0_hz=values['f0_hz'], f1_hz=values['f1_hz'],
+                  duration=values['duration_s'], method=values['method'])
+    return make_reference(kind, **kw, **common)
+
+
+class ReferenceGenerator(Node):
+
+    def __init__(self, **kwargs):
+        super().__init__('reference_generator', **kwargs)
+        self.params = ParameterSet(self, SPECS, self._validate, self._apply)
+        self.reference = reference_from(self.params.values)
+        self.lookahead_ns = int(round(1e9 / self.params['control_rate_hz']))
+        self.t0_ns = None
+        self.last_sent_ns = None
+        self.sent = {}          # stamp ns -> message, the last two, for re-sending
+        self.rejected = 0
+        self.pub = lockstep_publisher(self, JointState, 'reference')
+        lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
+
+    def _validate(self, merged):
+        try:
+            reference_from(merged)
+        except (ValueError, TypeError) as e:
+            return str(e)
+        return ''
+
+    def _apply(self, changed):
+        self.reference = reference_from(self.params.values)
+
+    def _publish(self, t_ns):
+        t = (t_ns - self.t0_ns) * 1e-9
+        value = float(self.reference.value(t))
+        if self.reference.unit == 'm':
+            msg = joint_state(t_ns, ('reference',), position=(value,))
+        else:
+            msg = joint_state(t_ns, ('reference',), effort=(value,))
+        self.pub.publish(msg)
+        self.last_sent_ns = t_ns
+        self.sent[t_ns] = msg
+        for k in [k for k in self.sent if k < t_ns - self.lookahead_ns]:
+            del self.sent[k]
+
+    def _on_measurement(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if self.t0_ns is None:
+            self.t0_ns = 0 if self.get_parameter('use_sim_time').value else t_ns
+        if t_ns < self.t0_ns:
+            self.rejected += 1
+            return
+        if self.last_sent_ns is not None and t_ns <= self.last_sent_ns:
+            # The plant re-sent a stalled step (e.g. a subscriber that matched late):
+            # send what it needs again; the controller pairs by stamp, so this is harmless.
+            for k in sorted(self.sent):
+                if k >= t_ns:
+                    self.pub.publish(self.sent[k])
+            return
+        self._publish(t_ns)
+        ahead = t_ns + self.lookahead_ns
+        if ahead > self.last_sent_ns:
+            self._publish(ahead)
+
+
+def main(args=None):
+    run_node(ReferenceGenerator, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,188 @@
+"""Scenario files: one experiment of the thesis campaign, checked before anything starts.
+
+A scenario is a YAML mapping (config/scenarios/*.yaml):
+
+    name: table16_10hz_pi_comp          # folder name of the run
+    reproduces: Table 16 test 6 / Fig. 65
+    thesis: {hysteresis_percent: 2.0}   # what the thesis measured there
+    description: ...                    # in its own words
+    control_rate_hz: 10000.0
+    seed: 0
+    quick: true                         # part of the quick campaign subset
+    nodes:                              # ROS parameters per node (names as declared)
+      reference_generator: {kind: sine, amplitude: 7.5e-6, ...}
+      pi_controller: {mode: pi_feedforward}
+      plant_simulator: {...}
+      bouc_wen_compensator: {...}
+      hysteresis_analyzer: {...}
+    bouc_wen_set: table12               # optional: a named set for plant + compensator
+    analysis: {kind: cycles|step|chirp, ...}
+    checks:                             # pass/fail against the thesis and the specs
+      - {metric: hysteresis_percent, max: 2.0, source: Table 16}
+
+Unknown keys, wrong types and missing fields raise ScenarioError with one line that
+names the file, the key and what was expected.
+"""
+
+from dataclasses import dataclass, field
+import os
+
+import yaml
+
+from .core.bouc_wen import NAMED_SETS
+
+NODE_NAMES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator',
+              'pi_controller', 'hysteresis_analyzer')
+ANALYSIS_KINDS = ('cycles', 'step', 'chirp')
+CHECK_KEYS = {'metric', 'max', 'min', 'source'}
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be run, with the one-line reason."""
+
+
+@dataclass
+class Scenario:
+    """A validated scenario (see the module docstring for the file layout)."""
+
+    path: str
+    name: str
+    reproduces: str
+    description: str
+    control_rate_hz: float
+    nodes: dict
+    analysis: dict
+    checks: list
+    thesis: dict = field(default_factory=dict)
+    seed: int = 0
+    quick: bool = False
+    bouc_wen_set: str = ''
+    time_mode: str = 'lockstep'
+
+    def as_dict(self):
+        return {k: getattr(self, k) for k in (
+            'name', 'reproduces', 'description', 'control_rate_hz', 'nodes', 'analysis',
+            'checks', 'thesis', 'seed', 'quick', 'bouc_wen_set', 'time_mode')}
+
+
+_FIELDS = {
+    'name': (str, True), 'reproduces': (str, True), 'description': (str, True),
+    'control_rate_hz': (float, True), 'nodes': (dict, True), 'analysis': (dict, True),
+    'checks': (list, False), 'thesis': (dict, False), 'seed': (int, False),
+    'quick': (bool, False), 'bouc_wen_set': (str, False), 'time_mode': (str, False),
+}
+
+
+def _type_ok(value, kind):
+    if kind is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def _node_specs():
+    from .nodes import (bouc_wen_compensator, hysteresis_analyzer, pi_controller,
+                        plant_simulator, reference_generator)
+    return {
+        'plant_simulator': plant_simulator.MODEL_SPECS + plant_simulator.RUN_SPECS,
+        'reference_generator': reference_generator.SPECS,
+        'bouc_wen_compensator': bouc_wen_compensator.SPECS,
+        'pi_controller': pi_controller.SPECS,
+        'hysteresis_analyzer': hysteresis_analyzer.SPECS,
+    }
+
+
+def _check_node_params(where, node, values, specs):
+    by_name = {s.name: s for s in specs}
+    for key, value in values.items():
+        if key == 'use_sim_time':
+            continue
+        spec = by_name.get(key)
+        if spec is None:
+            raise ScenarioError(f'{where}: nodes.{node}: unknown parameter {key!r} '
+                                f'(expected one of {", ".join(sorted(by_name))})')
+        d = spec.default
+        if isinstance(d, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(d, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(d, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        else:
+            ok = isinstance(value, str)
+        if not ok:
+            raise ScenarioError(f'{where}: nodes.{node}.{key}: expected '
+                                f'{type(d).__name__}, got {value!r}')
+        if spec.choices and value not in spec.choices:
+            raise ScenarioError(f'{where}: nodes.{node}.{key}: expected one of '
+                                f'{", ".join(map(str, spec.choices))}, got {value!r}')
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if (spec.min is not None and value < spec.min) or \
+                    (spec.max is not None and value > spec.max):
+                raise ScenarioError(f'{where}: nodes.{node}.{key}: {value!r} outside '
+                                    f'[{spec.min}, {spec.max}]')
+
+
+def load(path):
+    """Read and validate a scenario file; raise ScenarioError with a one-line reason."""
+    where = os.path.basename(path)
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except OSError as e:
+        raise ScenarioError(f'{path}: cannot read: {e.strerror}') from None
+    except yaml.YAMLError as e:
+        raise ScenarioError(f'{where}: not valid YAML: {str(e).splitlines()[0]}') from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f'{where}: expected a mapping of scenario keys')
+    for key in data:
+        if key not in _FIELDS:
+            raise ScenarioError(f'{where}: unknown key {key!r} (expected one of '
+                                f'{", ".join(sorted(_FIELDS))})')
+    for key, (kind, required) in _FIELDS.items():
+        if key not in data:
+            if required:
+                raise ScenarioError(f'{where}: missing key {key!r} ({kind.__name__})')
+            continue
+        if not _type_ok(data[key], kind):
+            raise ScenarioError(f'{where}: {key}: expected {kind.__name__}, '
+                                f'got {data[key]!r}')
+    specs = _node_specs()
+    for node, values in data['nodes'].items():
+        if node not in NODE_NAMES:
+            raise ScenarioError(f'{where}: nodes: unknown node {node!r} (expected one of '
+                                f'{", ".join(NODE_NAMES)})')
+        if not isinstance(values, dict):
+            raise ScenarioError(f'{where}: nodes.{node}: expected a mapping of parameters')
+        _check_node_params(where, node, values, specs[node])
+    kind = data['analysis'].get('kind')
+    if kind not in ANALYSIS_KINDS:
+        raise ScenarioError(f'{where}: analysis.kind: expected one of '
+                            f'{", ".join(ANALYSIS_KINDS)}, got {kind!r}')
+    for i, check in enumerate(data.get('checks', [])):
+        if not isinstance(check, dict) or 'metric' not in check or \
+                not set(check) <= CHECK_KEYS or not ({'max', 'min'} & set(check)):
+            raise ScenarioError(f'{where}: checks[{i}]: expected {{metric, max|min, source}}, '
+                                f'got {check!r}')
+    bw_set = data.get('bouc_wen_set', '')
+    if bw_set and bw_set not in NAMED_SETS:
+        raise ScenarioError(f'{where}: bouc_wen_set: expected one of '
+                            f'{", ".join(sorted(NAMED_SETS))}, got {bw_set!r}')
+    if data.get('time_mode', 'lockstep') not in ('lockstep', 'realtime'):
+        raise ScenarioError(f'{where}: time_mode: expected lockstep or realtime')
+    if data['control_rate_hz'] <= 0:
+        raise ScenarioError(f'{where}: control_rate_hz: expected > 0')
+    return Scenario(path=path, **{k: data[k] for k in data})
+
+
+def node_parameters(scenario):
+    """The per-node parameter dicts this scenario sets (before graph defaults)."""
+    nodes = {n: dict(v) for n, v in scenario.nodes.items()}
+    if scenario.bouc_wen_set:
+        p = NAMED_SETS[scenario.bouc_wen_set]
+        for node in ('plant_simulator', 'bouc_wen_compensator'):
+            for k in ('A', 'B', 'C', 'd', 'n'):
+                nodes.setdefault(node, {}).setdefault(f'bouc_wen_{k}', float(getattr(p, k)))
+    nodes.setdefault('plant_simulator', {})['seed'] = int(scenario.seed)
+    return nodes

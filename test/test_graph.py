@@ -1,0 +1,201 @@
+"""Launch-free integration tests of the five-node graph, composed and as processes.
+
+Synchronisation is by messages and parameter services only (every wait has a timeout);
+the plant is held until the runner has seen the whole graph, then started over its
+parameter service, as a user would with `ros2 param set`.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from rcl_interfaces.msg import ParameterEvent
+
+from piezo_flapper_ros.core import thesis
+from piezo_flapper_ros.core.loop import simulate
+from piezo_flapper_ros.core.metrics import inner_mean
+from piezo_flapper_ros.core.signals import make_reference
+from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+
+RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)
+DT_NS = 100_000
+F = 10.0           # Hz, Table 16's fastest point
+STROKE = thesis.CLOSED_LOOP_STROKE_M
+
+
+def _params(cycles, f=F, **over):
+    node_params = {
+        'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
+                                'frequency_hz': f, 'cycles': cycles},
+        'plant_simulator': {'duration_s': cycles / f},
+        'hysteresis_analyzer': {'period_s': 1.0 / f},
+    }
+    for node, values in over.items():
+        node_params.setdefault(node, {}).update(values)
+    return graph_parameters(node_params, RATE)
+
+
+def _run(params, processes=False, namespace='', cycles=3, f=F, during=None, timeout=300.0):
+    client = Client()
+    graph = Graph(params, namespace=namespace, processes=processes)
+    try:
+        graph.start()
+        collector = Collector(client, namespace, ('measurement', 'drive', 'analysis'))
+        client.wait_for_graph(graph, timeout=60.0)
+        if during is not None:
+            during(client, graph, collector)
+        run_lockstep(client, graph, int(round(cycles / f * RATE)) * DT_NS, collector, timeout)
+        # The analyzer reports a cycle when a sample of the next arrives; the run ends
+        # with the sample at t = cycles/f, which closes the last cycle.
+        client.spin_until(lambda: len(collector.messages['analysis']) >= cycles, 30.0)
+        return collector
+    finally:
+        graph.stop()
+        client.close()
+
+
+def _laser(collector):
+    # A stalled step is re-sent by the plant (lockstep_timeout_s): keep one per stamp.
+    seen = {}
+    for m in collector.messages['measurement']:
+        seen.setdefault(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,
+                        m.position[1])
+    return np.array([seen[k] for k in sorted(seen)])
+
+
+def _drive(collector):
+    # The drive for the final sample may or may not arrive before the run is stopped:
+    # compare the commands the plant actually applied (one per step before the end).
+    end = collector.last_stamp_ns
+    return np.array([m.effort[0] for m in collector.messages['drive']
+                     if m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec < end])
+
+
+def _hysteresis(collector):
+    return [m.position[1] for m in collector.messages['analysis']]
+
+
+def test_composed_closed_loop_meets_table16_and_equals_core_run():
+    cycles = 3
+    col = _run(_params(cycles), cycles=cycles)
+    # Table 16 #6: PI + compensator at 10 Hz, thesis 2 %.
+    hys = _hysteresis(col)
+    assert len(hys) == cycles
+    assert inner_mean(hys) <= thesis.TABLE16[10.0][1]
+    # The graph adds transport, not physics: same numbers as the in-process loop.
+    ref = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=F,
+                         cycles=cycles)
+    core = simulate(ref, RATE, mode='pi_feedforward')
+    laser = _laser(col)
+    assert len(laser) == len(core.laser)
+    assert np.array_equal(laser, core.laser)
+
+
+def test_processes_give_bit_identical_results_to_composed():
+    cycles = 2
+    composed = _run(_params(cycles), cycles=cycles)
+    separate = _run(_params(cycles), processes=True, cycles=cycles)
+    assert np.array_equal(_laser(composed), _laser(separate))
+    assert np.array_equal(_drive(composed), _drive(separate))
+    assert _hysteresis(composed) == _hysteresis(separate)
+
+
+def test_live_ki_change_takes_effect_without_a_bump():
+    cycles = 3
+    new_ki = 2.0e9
+    events = []
+
+    def change_mid_run(client, graph, collector):
+        client.node.create_subscription(ParameterEvent, '/parameter_events',
+                                        events.append, 100)
+        # Start, let half the run pass, then retune the running controller.
+        ok = client.set_parameters('/plant_simulator', {'running': True})
+        assert ok[0][0]
+        half = int(round(cycles / F * RATE / 2)) * DT_NS
+        assert client.spin_until(lambda: collector.last_stamp_ns >= half, 120.0)
+        assert client.set_parameters('/pi_controller', {'ki': new_ki}) == [(True, '')]
+
+    baseline = _drive(_run(_params(cycles), cycles=cycles))
+    changed = _run(_params(cycles), cycles=cycles, during=change_mid_run)
+    drive = _drive(changed)
+    assert len(drive) == len(baseline)
+    differ = np.nonzero(drive != baseline)[0]
+    assert differ.size > 0, 'the ki change had no effect'
+    k = differ[0]
+    assert 0 < k < len(drive) - 10
+    # The integral is stored as ∫Ki·e·dt, so the first changed step differs only by the
+    # changed slope of one increment (Ki·e·dt: ~1e9 V/(m s) · 0.1 um · 1e-4 s = 0.01 V),
+    # far below the drive's own step-to-step change at 10 Hz (~0.1 V).
+    assert abs(drive[k] - baseline[k]) < 0.05
+    assert np.max(np.abs(np.diff(drive))) <= 1.05 * np.max(np.abs(np.diff(baseline)))
+    # ...and it lands in /parameter_events, so a recorder has it.
+    names = [p.name for e in events if e.node == '/pi_controller' for p in e.changed_parameters]
+    assert 'ki' in names
+    # ...and from then on the controller behaves differently at every step.
+    assert np.all(drive[k:] != baseline[k:])
+
+
+def test_rejected_cross_parameter_changes_leave_old_values():
+    client = Client()
+    graph = Graph(_params(1), processes=False).start()
+    try:
+        client.wait_for_graph(graph, timeout=60.0)
+        before = client.get_parameters('/pi_controller', ['u_min', 'u_max'])
+        ok, reason = client.set_parameters_atomically('/pi_controller',
+                                                      {'u_min': 100.0, 'u_max': 90.0})
+        assert not ok and 'ordered' in reason
+        assert client.get_parameters('/pi_controller', ['u_min', 'u_max']) == before
+        # Merged with the current value: u_min above the current u_max is refused too.
+        res = client.set_parameters('/pi_controller', {'u_min': 149.9, 'u_max': 149.0})
+        assert res[1][0] is False or res[0][0] is False
+        # The compensator's invertibility rule, d > 2AB/(B+C) (Table 12: 0.373 um/V).
+        res = client.set_parameters('/bouc_wen_compensator', {'bouc_wen_d': 0.3e-6})
+        assert res == [(False, res[0][1])] and 'invertibility' in res[0][1]
+        assert client.get_parameters('/bouc_wen_compensator', ['bouc_wen_d']) == {
+            'bouc_wen_d': thesis.BW_TABLE12['d']}
+        # Out of the declared range: refused by the descriptor before any callback.
+        res = client.set_parameters('/pi_controller', {'u_max': 200.0})
+        assert res[0][0] is False
+        # Wrong type: an integer for a double is refused, as `ros2 param set kp 1` is.
+        res = client.set_parameters('/pi_controller', {'kp': 1})
+        assert res[0][0] is False
+        # A read-only parameter cannot change live.
+        res = client.set_parameters('/plant_simulator', {'control_rate_hz': 5000.0})
+        assert res[0][0] is False
+    finally:
+        graph.stop()
+        client.close()
+
+
+@pytest.mark.parametrize('processes', [False, True], ids=['composed', 'processes'])
+def test_two_namespaced_actuators_side_by_side(processes):
+    cycles = 2
+    client = Client()
+    p1 = _params(cycles)
+    p2 = _params(cycles, reference_generator={'amplitude': STROKE / 4, 'offset': STROKE / 4},
+                 pi_controller={'mode': 'pi'})
+    g1 = Graph(p1, namespace='/act1', processes=processes)
+    g2 = Graph(p2, namespace='/act2', processes=processes)
+    try:
+        g1.start()
+        g2.start()
+        c1 = Collector(client, '/act1', ('measurement',))
+        c2 = Collector(client, '/act2', ('measurement',))
+        client.wait_for_graph(g1, timeout=60.0)
+        client.wait_for_graph(g2, timeout=60.0)
+        end = int(round(cycles / F * RATE)) * DT_NS
+        for g in (g1, g2):
+            assert client.set_parameters(g.fq('plant_simulator'), {'running': True})[0][0]
+        assert client.spin_until(lambda: min(c1.last_stamp_ns, c2.last_stamp_ns) >= end, 300.0)
+    finally:
+        g1.stop()
+        g2.stop()
+        client.close()
+    # Each actuator ran its own loop: each equals its in-process twin, so nothing crossed.
+    r1 = simulate(make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2,
+                                 frequency_hz=F, cycles=cycles), RATE, mode='pi_feedforward')
+    r2 = simulate(make_reference('sine', amplitude=STROKE / 4, offset=STROKE / 4,
+                                 frequency_hz=F, cycles=cycles), RATE, mode='pi')
+    assert np.array_equal(_laser(c1), r1.laser)
+    assert np.array_equal(_laser(c2), r2.laser)
+    assert not math.isclose(np.ptp(r1.laser), np.ptp(r2.laser), rel_tol=0.2)

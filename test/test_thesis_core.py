@@ -1,0 +1,286 @@
+"""The simulated system against the thesis's figures (Tables 7, 11, 12, 15, 16, 17; Fig. 60).
+
+Every run goes through `loop.simulate` or the Plant. Hysteresis is measured as the thesis
+does (Section 4.3): the laser at its 1 kHz rate (Section 1.4; the plant samples and holds
+it, so every 10th sample of a 10 kHz run, t = 0, 1 ms, ...) against the clean input (the
+voltage in open loop, the displacement reference otherwise), averaged over the inner
+cycles of 5 (metrics.hysteresis_per_cycle + metrics.inner_mean). docs/model.md has the
+table of thesis figure vs our figure for every test here.
+"""
+
+from dataclasses import replace
+import functools
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from piezo_flapper_ros.core import design, loop, metrics, signals, thesis
+from piezo_flapper_ros.core.bouc_wen import BoucWen, BoucWenParams
+from piezo_flapper_ros.core.pi import PIGains
+from piezo_flapper_ros.core.plant import Plant, PlantParams
+
+UM = 1e-6
+RATE = 10000.0                                      # control rate (docs/model.md)
+GRID = int(round(RATE / thesis.LASER_RATE_HZ))      # every 10th sample: the 1 kHz laser
+BAND = thesis.TABLE15_HYSTERESIS_BAND_PERCENT       # (10.26, 14.97) %
+V_15UM = thesis.CLOSED_LOOP_STROKE_M / (PlantParams().stroke_gain * BoucWenParams().d)
+
+
+def _laser_hysteresis(rec, period, cycles=None):
+    """Per-cycle hysteresis (%) of the 1 kHz laser against the reference."""
+    return metrics.hysteresis_per_cycle(rec.t[::GRID], rec.reference[::GRID],
+                                        rec.laser[::GRID], period, cycles=cycles)
+
+
+# --- Table 11 / 12 / 15: the hysteresis model -------------------------------------------
+
+def test_table11_mass_and_stiffness_do_not_give_the_measured_mode():
+    # Table 11: k = 50 N/um, m = 3.8 g -> 18.3 kHz; Section 3.7 measures 1645 Hz. The plant
+    # uses 1645 Hz and keeps Table 11's damping ratio (docs/model.md).
+    f_t11 = design.mode_frequency(thesis.T11_STIFFNESS_N_PER_M, thesis.T11_MASS_KG)
+    assert f_t11 == pytest.approx(18.26e3, rel=1e-3)
+    assert f_t11 > 10 * thesis.ASSEMBLY_MODE_HZ
+    assert PlantParams().mode_hz == thesis.ASSEMBLY_MODE_HZ
+    zeta = thesis.T11_DAMPING_NS_PER_M / (
+        2 * math.sqrt(thesis.T11_STIFFNESS_N_PER_M * thesis.T11_MASS_KG))
+    assert zeta == pytest.approx(0.172, abs=5e-4)
+    assert PlantParams().damping_ratio == pytest.approx(zeta, rel=1e-12)
+
+
+def test_bouc_wen_table12_quasi_static_sine_is_inside_the_table15_band():
+    # 0-150 V sine, 2 cycles at 2000 points each; the second (steady) loop is measured.
+    n = 4000
+    v = 75.0 - 75.0 * np.cos(2 * math.pi * np.arange(2 * n + 1) / n)
+    y = np.array(BoucWen().simulate(v))
+    steady = slice(n, 2 * n + 1)
+    hys = metrics.hysteresis_percent(v[steady], y[steady])
+    assert BAND[0] <= hys <= BAND[1]
+    # notes/numerics.md, an independent implementation: 14.6 % and 75.6 um free stroke.
+    assert hys == pytest.approx(14.6, abs=0.05)
+    assert np.ptp(y[steady]) == pytest.approx(75.6 * UM, abs=0.1 * UM)
+
+
+@pytest.mark.slow
+def test_plant_0p05hz_open_loop_sine_matches_the_quasi_static_model():
+    # The full plant (amplifier, 1645 Hz mode, sensors) at 0.05 Hz: 20 s per cycle.
+    ref = signals.Sine(amplitude=75.0, offset=75.0, frequency_hz=0.05, cycles=2, unit='V')
+    rec = loop.simulate(ref, thesis.LASER_RATE_HZ, 'open_loop')  # 1 kHz: laser every step
+    hys = metrics.hysteresis_per_cycle(rec.t, rec.reference, rec.laser, ref.period)[-1]
+    assert BAND[0] <= hys <= BAND[1]
+    assert hys == pytest.approx(14.6, abs=0.15)          # notes/numerics.md
+    steady = rec.t >= ref.period
+    free = np.ptp(rec.x_flapper[steady]) / PlantParams().stroke_gain
+    assert free == pytest.approx(75.6 * UM, abs=0.2 * UM)  # notes/numerics.md
+
+
+# --- Section 3.5.2: the flapper stiffness worked example ----------------------------------
+
+def test_k_flapper_worked_example_through_the_plant_coupling():
+    p = PlantParams()
+    x_free_full, v_full = 80.0 * UM, 170.0  # Section 3.5.2's arithmetic: 80 um over 170 V
+    # 24.2 um at 75 V (FEA) <- 80 um·(75/170)·K_APA/(K_APA + K_flapper), K_flapper 0.58 N/um.
+    assert x_free_full * 75.0 / v_full * p.coupling == pytest.approx(24.2 * UM, abs=0.05 * UM)
+    k = design.k_flapper_from_point(thesis.FEA_FLAPPER_POINT_M, x_free_full,
+                                    thesis.FEA_FLAPPER_POINT_V, v_full, thesis.K_APA_N_PER_M)
+    assert k == pytest.approx(0.58e6, abs=0.005e6)
+    # The same through the Plant: a hysteresis-free stack with the thesis's 80 um/170 V.
+    lin = BoucWenParams(A=1e-9 * x_free_full / v_full, d=x_free_full / v_full)
+    plant = Plant(replace(p, bouc_wen=lin, strain_gauge_noise_m=0.0, laser_noise_m=0.0))
+    for _ in range(200):
+        out = plant.step(thesis.FEA_FLAPPER_POINT_V, 1e-4)
+    assert out.x_apa == pytest.approx(24.2 * UM, abs=0.05 * UM)
+    # The thesis's formula has no lever; the nozzle point moves d_f/d_p = 0.8 of it.
+    assert out.x_flapper == pytest.approx(0.8 * out.x_apa, rel=1e-12)
+
+
+# --- Section 3.7: the 1645 Hz mode ----------------------------------------------------------
+
+def test_assembly_mode_found_by_h1_of_a_broadband_drive():
+    rate = 20e3
+    p = PlantParams(laser_rate_hz=0.0)  # laser read every step; noise stays on
+    plant = Plant(p)
+    bias = 30.0  # small drive around a bias: the Bouc-Wen loops are tiny, near-linear
+    for _ in range(2000):
+        plant.step(bias, 1 / rate)
+    drive = bias + np.random.default_rng(1).standard_normal(int(2 * rate))
+    v = np.empty(drive.size)
+    x = np.empty(drive.size)
+    x_true = np.empty(drive.size)
+    for k, u in enumerate(drive):
+        out = plant.step(float(u), 1 / rate)
+        v[k], x[k], x_true[k] = out.v_piezo, out.laser, out.x_flapper
+    # Stack voltage -> nozzle point: the amplifier's own 2.9 kHz roll-off is left out.
+    f, h, coh = metrics.frequency_response(v, x, rate, nperseg=2048)
+    band = (f > 500.0) & (f < 3000.0) & (coh > 0.9)
+    assert band.sum() > 100
+
+    def residual(q):
+        gain, fn, zeta = q
+        r = f[band] / fn
+        model = gain / np.sqrt((1 - r * r) ** 2 + (2 * zeta * r) ** 2)
+        return np.log(np.abs(h[band])) - np.log(model)
+
+    gain, fn, zeta = least_squares(residual, [abs(h[1]), 1500.0, 0.2]).x
+    # Section 3.7: 1645 Hz; Table 11: ζ = 0.172.
+    assert fn == pytest.approx(thesis.ASSEMBLY_MODE_HZ, rel=0.015)
+    assert zeta == pytest.approx(p.damping_ratio, rel=0.1)
+    # The magnitude peak sits at fn·sqrt(1 − 2ζ²) = 1596 Hz, 3 % below the mode. The
+    # peak of a ζ = 0.17 mode is broad: its bin is read on the noise-free position.
+    f, h, coh = metrics.frequency_response(v, x_true, rate, nperseg=2048)
+    f_peak, _ = metrics.resonance_hz(f, h, coherence=coh)
+    assert f_peak == pytest.approx(1645.0 * math.sqrt(1 - 2 * 0.172 ** 2), rel=0.015)
+
+
+# --- Section 4.3 / Fig. 59-60: open loop vs feedforward on the ramp ----------------------
+
+@functools.lru_cache(maxsize=None)
+def _ramp_runs():
+    high_v = thesis.RAMP_HIGH_INPUT_V * thesis.AMP_GAIN  # 2.5 V × 20 = 50 V at the piezo
+    p = PlantParams()
+    # Two cycles: the first starts from rest and from h = 0; the second is the steady loop.
+    ol = loop.simulate(signals.Ramp(high=high_v, low=0.0, leg_s=thesis.RAMP_LEG_S, cycles=2,
+                                    unit='V'), RATE, 'open_loop', p)
+    # The compensated run asks for the nominal linear image of the same ramp.
+    g = p.stroke_gain * p.bouc_wen.d
+    ff = loop.simulate(signals.Ramp(high=g * high_v, low=0.0, leg_s=thesis.RAMP_LEG_S,
+                                    cycles=2, unit='m'), RATE, 'feedforward', p)
+    period = 2 * thesis.RAMP_LEG_S
+    return _laser_hysteresis(ol, period)[-1], _laser_hysteresis(ff, period)[-1]
+
+
+@pytest.mark.slow
+def test_feedforward_cuts_the_fig60_ramp_hysteresis_at_least_as_much_as_the_thesis():
+    ol, ff = _ramp_runs()
+    # Fig. 60: 12.6 % open loop; our model's loop must be inside Table 15's band.
+    assert BAND[0] <= ol <= BAND[1]
+    # Fig. 60: 5.26 % compensated, a factor 12.6/5.26 = 2.4.
+    assert ff <= thesis.FIG60_COMPENSATED_HYS_PERCENT
+    assert ol / ff >= thesis.FIG60_OPEN_LOOP_HYS_PERCENT / thesis.FIG60_COMPENSATED_HYS_PERCENT
+
+
+# --- Table 16: closed loop 0-15 um, 5 cycles ----------------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def _table16_run(freq, mode):
+    ref = signals.Sine(amplitude=thesis.CLOSED_LOOP_STROKE_M / 2,
+                       offset=thesis.CLOSED_LOOP_STROKE_M / 2, frequency_hz=freq,
+                       cycles=thesis.CYCLES)
+    rec = loop.simulate(ref, RATE, mode)
+    return metrics.inner_mean(_laser_hysteresis(rec, ref.period)), float(np.max(rec.drive))
+
+
+TABLE16_CASES = [pytest.param(f, mode, i, marks=[pytest.mark.slow] if f < 0.1 else [])
+                 for f in sorted(thesis.TABLE16) for i, mode in enumerate(('pi',
+                                                                           'pi_feedforward'))]
+
+
+@pytest.mark.parametrize('freq, mode, column', TABLE16_CASES)
+def test_table16_closed_loop_hysteresis_at_or_below_the_thesis(freq, mode, column):
+    hys, _ = _table16_run(freq, mode)
+    # Table 16 / Fig. 63-65: PI 1.3/1.7/7 %, PI + compensator 1.0/1.5/2 %.
+    assert hys <= thesis.TABLE16[freq][column]
+    # Table 5: < 3 % (the thesis's PI alone misses it at 10 Hz: 7 %).
+    if mode == 'pi_feedforward' or freq < 10.0:
+        assert hys < thesis.SPEC_HYSTERESIS_PERCENT
+
+
+def test_compensator_helps_the_pi_most_at_10hz():
+    # Table 16 at 10 Hz: 7 % -> 2 %, the compensator's largest gain.
+    pi_only, _ = _table16_run(10.0, 'pi')
+    with_ff, _ = _table16_run(10.0, 'pi_feedforward')
+    assert with_ff * 3.5 <= pi_only   # 7/2 = 3.5
+
+
+@pytest.mark.slow
+def test_sensor_noise_in_the_loop_dithers_the_bouc_wen_state_away():
+    # A known property of this model, not a thesis figure (docs/model.md, "Dither"): the
+    # PI feeds strain-gauge noise into the drive, every tiny reversal pulls h toward 0
+    # (by 2·B·|h|·δ per ±δ), and at 0.05 Hz the noise's voltage travel (~2000 V per cycle
+    # against 125 V of signal) leaves the stack nearly linear. The 15 um peak drive then
+    # falls to the linear image 15 um/(stroke_gain·d) = 45.4 V, close to Section 4.3's
+    # 45 V by coincidence; without noise the loop needs the full hysteretic range.
+    _, v_noisy = _table16_run(0.05, 'pi')
+    assert v_noisy == pytest.approx(V_15UM, abs=1.0)
+    assert v_noisy == pytest.approx(thesis.V_REF_15UM_V, abs=1.5)
+    ref = signals.Sine(amplitude=thesis.CLOSED_LOOP_STROKE_M / 2,
+                       offset=thesis.CLOSED_LOOP_STROKE_M / 2, frequency_hz=0.05, cycles=2)
+    rec = loop.simulate(ref, RATE, 'pi', PlantParams(strain_gauge_noise_m=0.0))
+    steady = rec.t >= ref.period
+    assert np.max(rec.drive[steady]) > V_15UM + 5.0
+    assert np.min(rec.drive[steady]) < -3.0
+
+
+# --- Table 7: step and bandwidth -----------------------------------------------------------
+
+def _step(rate, gains=None, signal='x_flapper'):
+    p = PlantParams(strain_gauge_noise_m=0.0, laser_noise_m=0.0)
+    ref = signals.Step(amplitude=10 * UM, offset=0.0, t_step=0.01, duration=0.05)
+    rec = loop.simulate(ref, rate, 'pi', p, gains)
+    return metrics.step_info(rec.t, getattr(rec, signal), t_step=0.01, y0=0.0, yf=10 * UM,
+                             band=thesis.SPEC_SETTLING_BAND)
+
+
+@pytest.mark.parametrize('signal', ['x_flapper', 'strain_gauge'])
+def test_step_meets_table7_with_default_gains_at_10khz(signal):
+    s = _step(RATE, signal=signal)
+    assert s['rise_time_s'] < thesis.SPEC_RISE_TIME_S            # Table 7: < 2 ms
+    assert s['settling_time_s'] < thesis.SPEC_SETTLING_TIME_S    # < 5 ms to 1 %
+    assert s['overshoot_percent'] < thesis.SPEC_OVERSHOOT_PERCENT    # < 10 %
+    assert s['undershoot_percent'] < thesis.SPEC_UNDERSHOOT_PERCENT  # < 1 %
+    # Section 4.4 measured a 1.15 ms rise on the prototype.
+    assert s['rise_time_s'] == pytest.approx(thesis.STEP_RISE_TIME_S, abs=0.5e-3)
+
+
+def test_same_gains_ring_at_2khz():
+    # docs/model.md: why 10 kHz. At 2 kHz the 1645 Hz mode is above Nyquist and the loop
+    # delay eats the phase margin: the same gains overshoot far past Table 7's 10 %.
+    assert _step(2000.0)['overshoot_percent'] > 3 * thesis.SPEC_OVERSHOOT_PERCENT
+    assert _step(5000.0, PIGains())['overshoot_percent'] < thesis.SPEC_OVERSHOOT_PERCENT
+
+
+def test_closed_loop_bandwidth_above_150hz():
+    ref = signals.Chirp(amplitude=0.5 * UM, offset=0.0, f0_hz=5.0, f1_hz=2000.0,
+                        duration=4.0)
+    rec = loop.simulate(ref, RATE, 'pi')
+    f, h, coh = metrics.frequency_response(rec.reference, rec.x_flapper, RATE, nperseg=4096)
+    bw = metrics.bandwidth_3db_hz(f, h, ref_freq=20.0, coherence=coh)
+    assert bw > thesis.SPEC_BANDWIDTH_HZ                 # Table 7: > 150 Hz at −3 dB
+    assert metrics.phase_crossing_hz(f, h, -90.0, coherence=coh) > thesis.SPEC_BANDWIDTH_HZ
+
+
+# --- Table 17: the charge amplifier, open loop --------------------------------------------
+
+@functools.lru_cache(maxsize=None)
+def _open_loop_15um(freq, amplifier_mode, factor=None):
+    p = PlantParams(amplifier_mode=amplifier_mode)
+    if factor is not None:
+        p = replace(p, charge_hysteresis_factor=factor)
+    # The nominal voltage for 0-15 um at the nozzle point: 15 um/(stroke_gain·d) = 45.4 V.
+    ref = signals.Sine(amplitude=V_15UM / 2, offset=V_15UM / 2, frequency_hz=freq,
+                       cycles=thesis.CYCLES, unit='V')
+    rec = loop.simulate(ref, RATE, 'open_loop', p)
+    return metrics.inner_mean(_laser_hysteresis(rec, ref.period))
+
+
+@pytest.mark.parametrize('freq', [1.0, 10.0])
+def test_charge_drive_cuts_hysteresis_and_is_near_table17(freq):
+    voltage = _open_loop_15um(freq, 'voltage')
+    charge = _open_loop_15um(freq, 'charge')
+    # Literature: charge drive removes 80-90 % of the hysteresis.
+    assert charge <= 0.2 * voltage
+    # Table 17: 3 % at 1 Hz, 0.8 % at 10 Hz; documented tolerance a factor of 2.
+    assert thesis.TABLE17[freq] / 2 <= charge <= 2 * thesis.TABLE17[freq]
+
+
+def test_charge_drive_at_100hz_is_limited_by_the_dynamics_not_the_hysteresis():
+    # Table 17 gives 1.8 % at 100 Hz; our model gives ~9 %. The loop is then the phase lag
+    # of amplifier, 1645 Hz mode and one control step against the drive (docs/model.md):
+    # a charge drive without any hysteresis above its corner gives nearly the same.
+    voltage = _open_loop_15um(100.0, 'voltage')
+    charge = _open_loop_15um(100.0, 'charge')
+    lag_only = _open_loop_15um(100.0, 'charge', factor=0.0)
+    assert charge <= 0.5 * voltage
+    assert abs(charge - lag_only) <= 1.0
+    assert lag_only > thesis.TABLE17[100.0]
