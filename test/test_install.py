@@ -34,8 +34,8 @@ def prefix(tmp_path_factory):
     build = tmp_path_factory.mktemp('src')
     # Build from a copy so the work tree gets no build/ or egg-info.
     src = build / 'src'
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns('.venv', '.git', 'build', 'out',
-                                                              '__pycache__', '*.egg-info'))
+    skip = shutil.ignore_patterns('.venv', '.git', 'build', 'out', '__pycache__', '*.egg-info')
+    shutil.copytree(ROOT, src, ignore=skip)
     r = subprocess.run([sys.executable, '-m', 'pip', 'install', '--no-deps', '--no-index',
                         '--no-build-isolation', '--prefix', str(dest), str(src)],
                        capture_output=True, text=True, timeout=300)
