@@ -75,7 +75,7 @@ def evaluate_checks(checks, report):
     return out
 
 
-def run(sc, out_dir, processes=False, timeout=None, log=print):
+def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     """Run one scenario; return its report dict (also written to <out_dir>/<name>/)."""
     from .bag.analysis import analyze_bag
     from .bag.recorder import BagRecorder, snapshot_parameters
@@ -103,7 +103,7 @@ def run(sc, out_dir, processes=False, timeout=None, log=print):
                                run_info={'scenario': sc.as_dict(), 'analysis': analysis,
                                          'processes': processes},
                                parameters=parameters)
-        run_lockstep(client, graph, steps * dt_ns, collector, timeout)
+        run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress)
         # Let the last messages of the other topics (drive, analysis) reach the bag.
         client.spin_until(lambda: False, 0.5)
     finally:

@@ -59,6 +59,8 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1):
     for name in NODES:
         if name != 'plant_simulator':
             out[name].setdefault('use_sim_time', lockstep)
+        # One service fewer in every wait set of the lockstep path (docs/performance.md).
+        out[name].setdefault('start_type_description_service', False)
     for name in ('plant_simulator', 'reference_generator', 'pi_controller'):
         out[name]['control_rate_hz'] = float(rate_hz)
     out['plant_simulator']['time_mode'] = time_mode
@@ -276,9 +278,14 @@ class Collector:
         from .nodes.common import lockstep_subscription
         self.messages = {t: [] for t in topics}
         self.last_stamp_ns = -1
-        for topic in topics:
+        self.subscriptions = [
             lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
                                   lambda m, t=topic: self._on(t, m))
+            for topic in topics]
+
+    def matched(self):
+        """True once every subscription has met its publisher: nothing will be missed."""
+        return all(s.get_publisher_count() > 0 for s in self.subscriptions)
 
     def _on(self, topic, msg):
         self.messages[topic].append(msg)
@@ -287,16 +294,26 @@ class Collector:
             self.last_stamp_ns = s.sec * 1_000_000_000 + s.nanosec
 
 
-def run_lockstep(client, graph, end_ns, collector, timeout):
+def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None):
     """Start the held plant and spin until the measurement stamped end_ns has arrived.
 
-    Raises TimeoutError (naming any dead node process) instead of waiting forever.
+    on_progress(t_sim_s) is called about twice a second. Raises TimeoutError (or
+    RuntimeError naming a dead node process) instead of waiting forever.
     """
+    if not client.spin_until(collector.matched, 30.0):
+        raise TimeoutError('the runner\'s subscriptions did not meet their publishers in 30 s')
     ok = client.set_parameters(graph.fq('plant_simulator'), {'running': True})
     if not ok[0][0]:
         raise RuntimeError(f'could not start the plant: {ok[0][1]}')
-    done = client.spin_until(lambda: collector.last_stamp_ns >= end_ns or graph.dead(),
-                             timeout)
+    next_report = [time.monotonic()]
+
+    def finished():
+        if on_progress is not None and time.monotonic() >= next_report[0]:
+            next_report[0] += 0.5
+            on_progress(max(collector.last_stamp_ns, 0) * 1e-9)
+        return collector.last_stamp_ns >= end_ns or bool(graph.dead())
+
+    done = client.spin_until(finished, timeout)
     if graph.dead():
         raise RuntimeError(f'node process(es) died during the run: {", ".join(graph.dead())}')
     if not done:

@@ -109,6 +109,7 @@ def test_live_ki_change_takes_effect_without_a_bump():
         client.node.create_subscription(ParameterEvent, '/parameter_events',
                                         events.append, 100)
         # Start, let half the run pass, then retune the running controller.
+        assert client.spin_until(collector.matched, 30.0)
         ok = client.set_parameters('/plant_simulator', {'running': True})
         assert ok[0][0]
         half = int(round(cycles / F * RATE / 2)) * DT_NS

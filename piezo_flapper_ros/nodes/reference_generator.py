@@ -1,9 +1,10 @@
 """reference_generator: the displacement (or voltage) reference, one sample per control step.
 
 Driven by the plant's `measurement`: for the sample stamped t_k it publishes the reference
-for t_k (if not sent yet) and for t_k + 1/control_rate_hz, one step ahead, so the reference
-is already at the controller when the next measurement arrives (a step then needs only
-the two hops plant → controller → plant). Time is counted from the first measurement.
+for t_k (if not sent yet) and for the next `lookahead_steps` steps, so the reference and
+the compensator's feedforward are already at the controller when the next measurement
+arrives (a step then needs only the two hops plant → controller → plant). Time counts
+from 0 in simulated time, from the first measurement on the wall clock.
 """
 
 
@@ -42,8 +43,11 @@ SPECS = [
     Param('f1_hz', thesis.CHIRP_F1_HZ, 'Chirp end frequency', 'Hz',
           'Section 4.4: 100 Hz; Appendix D: 2000 Hz', min=1e-4, max=1e5),
     Param('method', 'linear', 'Chirp frequency law', '', '', choices=('linear', 'logarithmic')),
-    Param('control_rate_hz', 10000.0, "Step rate, the same as the plant's: sets the one-step "
-          'lookahead', 'Hz', '', min=10.0, max=1e5, read_only=True),
+    Param('control_rate_hz', 10000.0, "Step rate, the same as the plant's: sets the lookahead "
+          'step', 'Hz', '', min=10.0, max=1e5, read_only=True),
+    Param('lookahead_steps', 2, 'Steps ahead of the plant the reference is sent, so the '
+          'reference and feedforward wait at the controller (docs/performance.md)', '', '',
+          min=0, max=100, read_only=True),
 ]
 
 
@@ -73,9 +77,11 @@ class ReferenceGenerator(Node):
         super().__init__('reference_generator', **kwargs)
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
         self.reference = reference_from(self.params.values)
-        self.lookahead_ns = int(round(1e9 / self.params['control_rate_hz']))
+        self.step_ns = int(round(1e9 / self.params['control_rate_hz']))
+        self.lookahead_ns = self.step_ns * self.params['lookahead_steps']
         self.t0_ns = None
         self.last_sent_ns = None
+        self.last_meas_ns = None
         self.sent = {}          # stamp ns -> message, the last two, for re-sending
         self.rejected = 0
         self.pub = lockstep_publisher(self, JointState, 'reference')
@@ -111,17 +117,17 @@ class ReferenceGenerator(Node):
         if t_ns < self.t0_ns:
             self.rejected += 1
             return
-        if self.last_sent_ns is not None and t_ns <= self.last_sent_ns:
+        if self.last_meas_ns is not None and t_ns <= self.last_meas_ns:
             # The plant re-sent a stalled step (e.g. a subscriber that matched late):
             # send what it needs again; the controller pairs by stamp, so this is harmless.
             for k in sorted(self.sent):
                 if k >= t_ns:
                     self.pub.publish(self.sent[k])
             return
-        self._publish(t_ns)
-        ahead = t_ns + self.lookahead_ns
-        if ahead > self.last_sent_ns:
-            self._publish(ahead)
+        self.last_meas_ns = t_ns
+        for ahead in range(t_ns, t_ns + self.lookahead_ns + 1, self.step_ns):
+            if self.last_sent_ns is None or ahead > self.last_sent_ns:
+                self._publish(ahead)
 
 
 def main(args=None):

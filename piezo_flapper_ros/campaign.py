@@ -1,0 +1,193 @@
+"""campaign: the thesis's chapter 4 test campaign over the node graph, side by side.
+
+    ros2 run piezo_flapper_ros campaign --out out/campaign [--full] [--processes]
+
+Runs every scenario of config/scenarios/ (the quick subset, `quick: true`, by default;
+all of them with --full) through `experiment`, each recorded and analysed in its own
+sub-folder, then writes campaign.md and campaign.json: for each thesis figure the
+thesis value, ours, the difference and the verdict of each check, and an index of
+the plots. Progress goes to the terminal (one updating line) or, when the output is
+not a terminal, as plain lines.
+"""
+
+import argparse
+import glob
+import json
+import math
+import os
+import sys
+import time
+
+from . import experiment, scenario as scn
+
+
+def scenario_dir():
+    """config/scenarios in the source tree, else the installed share/ copy."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    src = os.path.join(here, 'config', 'scenarios')
+    if os.path.isdir(src):
+        return src
+    from ament_index_python.packages import get_package_share_directory
+    return os.path.join(get_package_share_directory('piezo_flapper_ros'), 'config', 'scenarios')
+
+
+def select(paths, full):
+    scenarios = [scn.load(p) for p in sorted(paths)]
+    return [s for s in scenarios if full or s.quick]
+
+
+class Progress:
+    """One updating status line on a terminal; plain lines elsewhere."""
+
+    def __init__(self, total_steps, stream=sys.stdout):
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.total = max(1, total_steps)
+        self.done_steps = 0
+        self.t0 = time.monotonic()
+
+    def eta(self, current_steps):
+        elapsed = time.monotonic() - self.t0
+        done = self.done_steps + current_steps
+        if done <= 0:
+            return math.nan
+        return elapsed / done * (self.total - done)
+
+    def update(self, i, n, sc, t_sim, t_end, rate):
+        if not self.tty:
+            return
+        steps = t_sim * rate
+        eta = self.eta(steps)
+        line = (f'[{i}/{n}] {sc.name}: sim {t_sim:.3f}/{t_end:.3f} s, wall '
+                f'{time.monotonic() - self.t0:.0f} s, ~{eta:.0f} s left')
+        self.stream.write('\r' + line[:120].ljust(120))
+        self.stream.flush()
+
+    def finished(self, i, n, report):
+        self.done_steps += report['steps']
+        line = f'[{i}/{n}] ' + experiment.summary_line(report)
+        eta = self.eta(0)
+        if self.tty:
+            self.stream.write('\r' + ' ' * 120 + '\r')
+        self.stream.write(line + (f'; ~{eta:.0f} s left' if i < n else '') + '\n')
+        self.stream.flush()
+
+
+def _main_figures(report):
+    """The thesis figures of this run: [(metric, thesis, ours)]."""
+    rows = []
+    for metric, thesis_value in report.get('thesis', {}).items():
+        ours = report.get(metric)
+        if isinstance(ours, dict):
+            ours = ours.get('mean')
+        rows.append((metric, thesis_value,
+                     float(ours) if isinstance(ours, (int, float)) else math.nan))
+    return rows
+
+
+def write_summary(out_dir, reports, full, processes, wall):
+    entries = []
+    for r in reports:
+        figures = [{'metric': m, 'thesis': t, 'ours': o,
+                    'difference': (o - t) if math.isfinite(o) else None}
+                   for m, t, o in _main_figures(r)]
+        plots = sorted(os.path.relpath(p, out_dir)
+                       for p in glob.glob(os.path.join(out_dir, r['scenario'], '*.png')))
+        entries.append({'scenario': r['scenario'], 'reproduces': r['reproduces'],
+                        'figures': figures, 'checks': r['checks'],
+                        'passed': all(c['passed'] for c in r['checks']),
+                        'wall_time_s': r['wall_time_s'], 'steps': r['steps'],
+                        'plots': plots})
+    summary = {'full': full, 'processes': processes, 'wall_time_s': wall,
+               'passed': all(e['passed'] for e in entries), 'runs': entries}
+    with open(os.path.join(out_dir, 'campaign.json'), 'w') as f:
+        json.dump(summary, f, indent=2, sort_keys=True, default=experiment._json_default)
+    lines = ['# Thesis campaign on the simulator', '',
+             f"{'Full' if full else 'Quick'} campaign, nodes "
+             f"{'in separate processes' if processes else 'composed in one process'}, "
+             f'{len(entries)} runs in {wall:.0f} s wall time. '
+             f"Overall: **{'PASS' if summary['passed'] else 'FAIL'}**.", '',
+             '| run | reproduces | figure | thesis | ours | difference | checks |',
+             '|---|---|---|---|---|---|---|']
+    for e in entries:
+        checks = '; '.join(
+            f"{'✔' if c['passed'] else '✘'} {c['metric']} "
+            f"{'≤' if 'max' in c else '≥'} {c.get('max', c.get('min'))} ({c['source']})"
+            for c in e['checks'])
+        for k, fig in enumerate(e['figures'] or [{'metric': '', 'thesis': '', 'ours': math.nan,
+                                                  'difference': None}]):
+            diff = fig['difference']
+            lines.append(
+                f"| {e['scenario'] if k == 0 else ''} | {e['reproduces'] if k == 0 else ''} | "
+                f"{fig['metric']} | {_fmt(fig['thesis'])} | {_fmt(fig['ours'])} | "
+                f"{_fmt(diff)} | {checks if k == 0 else ''} |")
+    lines += ['', '## Plots', '']
+    for e in entries:
+        if e['plots']:
+            links = ', '.join(f'[{os.path.basename(p)}]({p})' for p in e['plots'])
+            lines.append(f"- {e['scenario']}: {links}")
+    lines += ['', 'Where a figure cannot match, the scenario file and docs/model.md say why.']
+    with open(os.path.join(out_dir, 'campaign.md'), 'w') as f:
+        f.write('\n'.join(lines) + '\n')
+    return summary
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return 'n/a' if not math.isfinite(v) else f'{v:.4g}'
+    return '' if v is None else str(v)
+
+
+def main(argv=None):
+    from rclpy.utilities import remove_ros_args
+    argv = remove_ros_args(sys.argv if argv is None else ['campaign'] + list(argv))[1:]
+    ap = argparse.ArgumentParser(prog='campaign', description=__doc__.split('\n')[0])
+    ap.add_argument('--out', required=True, help='output folder (must not hold earlier runs)')
+    ap.add_argument('--full', action='store_true', help='all scenarios, not the quick subset')
+    ap.add_argument('--processes', action='store_true', help='one process per node')
+    ap.add_argument('--scenarios', default=None, help='folder of scenario files')
+    ap.add_argument('--only', nargs='*', default=None, help='run only these scenario names')
+    args = ap.parse_args(argv)
+    try:
+        paths = glob.glob(os.path.join(args.scenarios or scenario_dir(), '*.yaml'))
+        chosen = select(paths, args.full or bool(args.only))
+        if args.only:
+            chosen = [s for s in chosen if s.name in args.only]
+            missing = set(args.only) - {s.name for s in chosen}
+            if missing:
+                raise scn.ScenarioError(f'no scenario named {", ".join(sorted(missing))}')
+        if not chosen:
+            raise scn.ScenarioError('no scenario selected')
+    except scn.ScenarioError as e:
+        print(f'campaign: {e}', file=sys.stderr)
+        return experiment.EXIT_BAD_INPUT
+    os.makedirs(args.out, exist_ok=True)
+    total = 0
+    for s in chosen:
+        _, _, ref = experiment.prepare(s)
+        total += int(round(ref.duration * s.control_rate_hz))
+    progress = Progress(total)
+    reports = []
+    t0 = time.monotonic()
+    for i, s in enumerate(chosen, 1):
+        _, _, ref = experiment.prepare(s)
+
+        def on_progress(t, i=i, s=s, ref=ref):
+            progress.update(i, len(chosen), s, t, ref.duration, s.control_rate_hz)
+
+        try:
+            report = experiment.run(s, args.out, args.processes, on_progress=on_progress)
+        except (scn.ScenarioError, TimeoutError, RuntimeError) as e:
+            print(f'campaign: {s.name}: run failed: {e}', file=sys.stderr)
+            return experiment.EXIT_RUN_FAILED
+        reports.append(report)
+        progress.finished(i, len(chosen), report)
+    summary = write_summary(args.out, reports, args.full, args.processes,
+                            time.monotonic() - t0)
+    print(f"campaign: {'PASS' if summary['passed'] else 'FAIL'}: {len(reports)} runs, "
+          f"{summary['wall_time_s']:.0f} s; see {os.path.join(args.out, 'campaign.md')}")
+    return experiment.EXIT_OK if summary['passed'] else experiment.EXIT_CHECK_FAILED
+
+
+if __name__ == '__main__':
+    sys.exit(main())
