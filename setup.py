@@ -20,6 +20,8 @@ executables = {
     'experiment': 'piezo_flapper_ros.experiment:main',
     'campaign': 'piezo_flapper_ros.campaign:main',
     'design_check': 'piezo_flapper_ros.design_check:main',
+    'identify': 'piezo_flapper_ros.identify:main',
+    'tune': 'piezo_flapper_ros.tune:main',
 }
 
 

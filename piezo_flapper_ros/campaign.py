@@ -74,7 +74,7 @@ class Progress:
 
 
 def _main_figures(report):
-    """The thesis figures of this run: [(metric, thesis, ours)]."""
+    """Return the thesis figures of this run: [(metric, thesis, ours)]."""
     rows = []
     for metric, thesis_value in report.get('thesis', {}).items():
         ours = report.get(metric)

@@ -47,15 +47,16 @@ def prepare(sc):
         # Not periodic: one "cycle" spans the run, so the online analyzer stays quiet.
         analyzer.setdefault('period_s', float(ref.duration) * 2.0)
     params = graph_parameters(nodes, sc.control_rate_hz, sc.time_mode, listeners=1)
-    analysis = dict(sc.analysis)
-    analysis.setdefault('period_s', analyzer['period_s'])
-    analysis.setdefault('input_signal', analyzer.get('input_signal', 'reference'))
-    analysis.setdefault('output_signal', analyzer.get('output_signal', 'laser'))
-    analysis.setdefault('sample_rate_hz', analyzer.get('sample_rate_hz', 1000.0))
-    analysis.setdefault('duration_s', float(ref.duration))
-    analysis.setdefault('reference_kind', ref.kind)
+    # The offline analysis's settings (docs/bags.md): the same as the online analyzer's.
+    analysis = {'kind': ref.kind, 'scenario_analysis': sc.analysis['kind'],
+                'period_s': analyzer['period_s'],
+                'input_signal': analyzer.get('input_signal', 'reference'),
+                'output_signal': analyzer.get('output_signal', 'laser'),
+                'sample_rate_hz': analyzer.get('sample_rate_hz', 1000.0),
+                'duration_s': float(ref.duration), 'unit': ref.unit,
+                'sim_time': sc.time_mode == 'lockstep'}
     if ref.kind == 'step':
-        analysis.setdefault('t_step', float(ref.t_step))
+        analysis['t_step_s'] = float(ref.t_step)
     return params, analysis, ref
 
 
@@ -77,7 +78,7 @@ def evaluate_checks(checks, report):
 
 def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     """Run one scenario; return its report dict (also written to <out_dir>/<name>/)."""
-    from .bag.analysis import analyze_bag
+    from .analyze import analyze_bag
     from .bag.recorder import BagRecorder, snapshot_parameters
 
     params, analysis, ref = prepare(sc)
@@ -157,7 +158,7 @@ def main(argv=None):
     except scn.ScenarioError as e:
         print(f'experiment: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (TimeoutError, RuntimeError) as e:
+    except (TimeoutError, RuntimeError, ValueError) as e:
         print(f'experiment: run failed: {e}', file=sys.stderr)
         return EXIT_RUN_FAILED
     print(summary_line(report))

@@ -273,25 +273,29 @@ class Client:
 class Collector:
     """Keep the messages of some topics of one actuator, by topic, as they arrive."""
 
-    def __init__(self, client, namespace='', topics=('measurement',)):
+    def __init__(self, client, namespace='', topics=('measurement',), end_ns=None):
         from sensor_msgs.msg import JointState
         from .nodes.common import lockstep_subscription
         self.messages = {t: [] for t in topics}
         self.last_stamp_ns = -1
+        # A stamp past the run's end is nobody's real sample: it must not end the wait.
+        self.end_ns = end_ns
         self.subscriptions = [
             lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
                                   lambda m, t=topic: self._on(t, m))
             for topic in topics]
 
     def matched(self):
-        """True once every subscription has met its publisher: nothing will be missed."""
+        """Return True once every subscription has met its publisher (nothing is missed)."""
         return all(s.get_publisher_count() > 0 for s in self.subscriptions)
 
     def _on(self, topic, msg):
         self.messages[topic].append(msg)
         if topic == 'measurement':
             s = msg.header.stamp
-            self.last_stamp_ns = s.sec * 1_000_000_000 + s.nanosec
+            t = s.sec * 1_000_000_000 + s.nanosec
+            if self.end_ns is None or t <= self.end_ns:
+                self.last_stamp_ns = max(self.last_stamp_ns, t)
 
 
 def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None):

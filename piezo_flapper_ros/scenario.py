@@ -177,7 +177,7 @@ def load(path):
 
 
 def node_parameters(scenario):
-    """The per-node parameter dicts this scenario sets (before graph defaults)."""
+    """Return the per-node parameter dicts this scenario sets (before graph defaults)."""
     nodes = {n: dict(v) for n, v in scenario.nodes.items()}
     if scenario.bouc_wen_set:
         p = NAMED_SETS[scenario.bouc_wen_set]

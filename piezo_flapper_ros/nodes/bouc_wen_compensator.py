@@ -7,11 +7,13 @@ a change that breaks invertibility (d > 2AB/(B+C)) is refused with that reason.
 """
 
 
+import math
+
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, joint_state, lockstep_publisher, lockstep_subscription, Param,
-                     ParameterSet, run_node, stamp_to_ns)
+from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
+                     MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, stamp_to_ns)
 from .plant_simulator import MODEL_SPECS
 from ..core.bouc_wen import BoucWenParams
 from ..core.compensator import InverseBoucWen
@@ -43,7 +45,7 @@ class BoucWenCompensator(Node):
                                       v['v_max'])
         self.last_ns = None
         self.last_msg = None
-        self.rejected = 0
+        self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'feedforward')
         lockstep_subscription(self, JointState, 'reference', self._on_reference)
 
@@ -60,18 +62,21 @@ class BoucWenCompensator(Node):
 
     def _on_reference(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if self.last_ns is not None and t_ns <= self.last_ns:
-            if t_ns == self.last_ns and self.last_msg is not None:
-                self.pub.publish(self.last_msg)
-            else:
-                self.rejected += 1
+        if self.last_ns is not None and t_ns == self.last_ns and self.last_msg is not None:
+            self.pub.publish(self.last_msg)     # a re-sent step: answer it again
             return
-        y = entry(msg, 'reference', 'position')
-        try:
-            v = self.inverse.step(y)
-        except ValueError:
-            self.rejected += 1
+        if not self.guard.stamp(t_ns, self.last_ns):
             return
+        volt = entry(msg, 'reference', 'effort')
+        disp = entry(msg, 'reference', 'position')
+        if math.isfinite(volt):
+            if math.isfinite(disp):
+                self.guard.reject('reference_needs_exactly_one_of_position_effort')
+            return      # a voltage reference (open loop): nothing to invert
+        y = self.guard.value(disp, MAX_DISPLACEMENT_M, 'reference')
+        if not math.isfinite(y):
+            return      # refused whole; the real reference for this step still counts
+        v = self.inverse.step(y)
         self.last_ns = t_ns
         self.last_msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
         self.pub.publish(self.last_msg)

@@ -138,6 +138,58 @@ class ParameterSet:
             self._apply(changed)
 
 
+# Magnitudes no real signal of this actuator reaches: a value beyond them is refused as
+# data, never passed on (the stroke is tens of um, the amplifier -20...+150 V).
+MAX_DISPLACEMENT_M = 1e-3
+MAX_VOLTAGE_V = 1e3
+# A stamp this far ahead of the node's clock is refused (one bad message must not make
+# every later, correct one look stale).
+MAX_FUTURE_NS = 1_000_000_000
+
+
+class InputGuard:
+    """Count what a node refuses, by kind, and log each kind at most every few seconds."""
+
+    def __init__(self, node, log_period_s=5.0):
+        self.node = node
+        self.counts = {}
+        self._last_log = {}
+        self._period = log_period_s
+
+    def reject(self, kind, detail=''):
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        import time
+        now = time.monotonic()
+        if now - self._last_log.get(kind, -math.inf) >= self._period:
+            self._last_log[kind] = now
+            more = f': {detail}' if detail else ''
+            self.node.get_logger().warning(
+                f'refused input ({kind}, {self.counts[kind]} so far){more}')
+
+    def stamp(self, t_ns, last_ns):
+        """Return True when t_ns may follow last_ns; count and refuse otherwise."""
+        if last_ns is not None and t_ns <= last_ns:
+            self.reject('stamp_not_after_last')
+            return False
+        # Before the first /clock a simulated clock reads 0, which is also where a run
+        # starts: the bound holds from the first message on.
+        now = self.node.get_clock().now().nanoseconds
+        if t_ns > now + MAX_FUTURE_NS:
+            self.reject('stamp_in_future', f'{t_ns * 1e-9:.6f} s vs clock {now * 1e-9:.6f} s')
+            return False
+        return True
+
+    def value(self, x, limit, kind):
+        """Return x when finite and within +-limit, else count it and return nan."""
+        if not math.isfinite(x):
+            self.reject(f'{kind}_missing_or_non_finite')
+            return math.nan
+        if abs(x) > limit:
+            self.reject(f'{kind}_out_of_range', f'{x!r}')
+            return math.nan
+        return x
+
+
 def stamp_to_ns(stamp):
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 

@@ -13,8 +13,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, joint_state, lockstep_subscription, ns_to_stamp,
-                     Param, ParameterSet, run_node, stamp_to_ns)
+from .common import (entry, InputGuard, joint_state, lockstep_subscription, MAX_DISPLACEMENT_M,
+                     MAX_VOLTAGE_V, ns_to_stamp, Param, ParameterSet, run_node, stamp_to_ns)
 from ..core import thesis
 from ..core.metrics import CycleAnalyzer
 
@@ -56,6 +56,7 @@ class HysteresisAnalyzer(Node):
         self.inputs = {}
         self.refs = {}
         self.results = []
+        self.guard = InputGuard(self)
         self.pub = self.create_publisher(JointState, 'analysis', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
@@ -71,9 +72,11 @@ class HysteresisAnalyzer(Node):
             self.t0_ns = 0 if self.get_parameter('use_sim_time').value else t_ns
         if t_ns <= self.last_ns:
             return      # a re-sent step: already analysed
-        y = entry(msg, self.params['output_signal'], 'position')
-        v = entry(msg, self.params['output_signal'], 'effort')
-        if not math.isfinite(y):
+        y = self.guard.value(entry(msg, self.params['output_signal'], 'position'),
+                             MAX_DISPLACEMENT_M, 'measurement')
+        v = self.guard.value(entry(msg, self.params['output_signal'], 'effort'),
+                             MAX_VOLTAGE_V, 'measurement_voltage')
+        if not (math.isfinite(y) and math.isfinite(v)) or not self.guard.stamp(t_ns, None):
             return
         self.meas[t_ns] = y
         if self.params['input_signal'] == 'piezo_voltage':
@@ -82,7 +85,12 @@ class HysteresisAnalyzer(Node):
 
     def _on_reference(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
+        if t_ns <= self.last_ns or not self.guard.stamp(t_ns, None):
+            return
         x = entry(msg, 'reference', 'position')
+        if math.isfinite(x) and abs(x) > MAX_DISPLACEMENT_M:
+            self.guard.reject('reference_out_of_range')
+            return
         self.refs[t_ns] = x
         if self.params['input_signal'] == 'reference':
             self.inputs[t_ns] = x if math.isfinite(x) else entry(msg, 'reference', 'effort')

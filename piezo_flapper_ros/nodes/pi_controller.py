@@ -12,8 +12,9 @@ import math
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, joint_state, lockstep_publisher, lockstep_subscription, Param,
-                     ParameterSet, run_node, stamp_to_ns)
+from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
+                     MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param, ParameterSet, run_node,
+                     stamp_to_ns)
 from ..core import thesis
 from ..core.loop import LoopController, MODES
 from ..core.pi import ANTIWINDUP, PIGains
@@ -59,7 +60,7 @@ class PIControllerNode(Node):
         self.refs = {}      # stamp ns -> (displacement m, voltage V)
         self.ffs = {}       # stamp ns -> feedforward V
         self.last_ns = None
-        self.rejected = 0
+        self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'drive')
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
         lockstep_subscription(self, JointState, 'reference', self._on_reference)
@@ -73,29 +74,36 @@ class PIControllerNode(Node):
         if 'mode' in changed:
             self.loop.set_mode(changed['mode'])
 
-    def _fresh(self, t_ns):
-        return self.last_ns is None or t_ns > self.last_ns
-
+    # A malformed message is refused whole and does not use up its stamp: the real
+    # message for that step still counts when it comes.
     def _on_measurement(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        fb = entry(msg, self.params['feedback'], 'position')
-        if not self._fresh(t_ns) or not math.isfinite(fb):
-            self.rejected += 1
-            return
-        self.meas[t_ns] = fb
-        self._try_step()
+        fb = self.guard.value(entry(msg, self.params['feedback'], 'position'),
+                              MAX_DISPLACEMENT_M, 'feedback')
+        if math.isfinite(fb) and self.guard.stamp(t_ns, self.last_ns):
+            self.meas[t_ns] = fb
+            self._try_step()
 
     def _on_reference(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if self._fresh(t_ns):
-            self.refs[t_ns] = (entry(msg, 'reference', 'position'),
-                               entry(msg, 'reference', 'effort'))
+        disp = entry(msg, 'reference', 'position')
+        volt = entry(msg, 'reference', 'effort')
+        if math.isfinite(disp) == math.isfinite(volt):
+            self.guard.reject('reference_needs_exactly_one_of_position_effort')
+            return
+        if math.isfinite(disp):
+            ok = math.isfinite(self.guard.value(disp, MAX_DISPLACEMENT_M, 'reference'))
+        else:
+            ok = math.isfinite(self.guard.value(volt, MAX_VOLTAGE_V, 'reference'))
+        if ok and self.guard.stamp(t_ns, self.last_ns):
+            self.refs[t_ns] = (disp, volt)
             self._try_step()
 
     def _on_feedforward(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if self._fresh(t_ns):
-            self.ffs[t_ns] = entry(msg, 'feedforward', 'effort')
+        v = self.guard.value(entry(msg, 'feedforward', 'effort'), MAX_VOLTAGE_V, 'feedforward')
+        if math.isfinite(v) and self.guard.stamp(t_ns, self.last_ns):
+            self.ffs[t_ns] = v
             self._try_step()
 
     def _try_step(self):
@@ -111,9 +119,7 @@ class PIControllerNode(Node):
                                    feedback=self.meas[t_ns])
             except ValueError as e:
                 # Hold the last drive rather than stall the plant or pass a bad value on.
-                self.rejected += 1
-                self.get_logger().warning(f'step at {t_ns} ns held the last drive: {e}',
-                                          throttle_duration_sec=1.0)
+                self.guard.reject('step_held', str(e))
                 u = self.loop.drive
             self.last_ns = t_ns
             for d in (self.meas, self.refs, self.ffs):

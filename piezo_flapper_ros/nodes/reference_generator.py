@@ -8,11 +8,13 @@ from 0 in simulated time, from the first measurement on the wall clock.
 """
 
 
+import math
+
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (joint_state, lockstep_publisher, lockstep_subscription, Param,
-                     ParameterSet, run_node, stamp_to_ns)
+from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
+                     MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, stamp_to_ns)
 from ..core import thesis
 from ..core.signals import make_reference
 
@@ -83,7 +85,7 @@ class ReferenceGenerator(Node):
         self.last_sent_ns = None
         self.last_meas_ns = None
         self.sent = {}          # stamp ns -> message, the last two, for re-sending
-        self.rejected = 0
+        self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'reference')
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
 
@@ -112,10 +114,17 @@ class ReferenceGenerator(Node):
 
     def _on_measurement(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
+        # Only a well-formed plant sample may pace the reference.
+        for name in ('strain_gauge', 'laser'):
+            if not math.isfinite(self.guard.value(entry(msg, name, 'position'),
+                                                  MAX_DISPLACEMENT_M, 'measurement')):
+                return
+        if not self.guard.stamp(t_ns, None):
+            return
         if self.t0_ns is None:
             self.t0_ns = 0 if self.get_parameter('use_sim_time').value else t_ns
         if t_ns < self.t0_ns:
-            self.rejected += 1
+            self.guard.reject('stamp_before_start')
             return
         if self.last_meas_ns is not None and t_ns <= self.last_meas_ns:
             # The plant re-sent a stalled step (e.g. a subscriber that matched late):

@@ -1,0 +1,612 @@
+"""Offline analysis of a recorded run, with the figures the online analyzer publishes.
+
+The bag is read once, message by message. Samples are made exactly as the
+hysteresis_analyzer node makes them: `measurement`, the input (`reference`, `drive` or
+the measured piezo voltage) and `reference` are paired by identical header stamps
+(never by log time); time is t = stamp - t0, t0 = 0 in simulated time (the analyzer's
+use_sim_time) else the first measurement stamp; only samples on the ``sample_rate_hz``
+grid counted from t0 are used; a sample needs a finite input and an output and piezo
+voltage within the analyzer's input guard (|y| <= 1 mm, |v| <= 1 kV); a reference
+beyond 1 mm is refused as online. Which analysis applies comes from the reference kind:
+
+- sine, triangle, ramp: per-cycle figures by core.metrics.CycleAnalyzer (the online
+  code), memory one cycle; the report's means are over the inner cycles.
+- step: core.metrics.step_info on the output against t_step.
+- chirp: core.metrics.frequency_response from the input to the output, its -3 dB
+  bandwidth, -90 degree crossing and resonance (coherence >= 0.9 bins).
+
+Step and chirp runs keep their grid samples (16 bytes each); the plots get at most a few
+thousand decimated points per curve. Settings come from the bag's run_info (`analysis`,
+then the parameter snapshot), else from the /parameter_events declarations, else from
+the caller (CLI flags), else the analyzer's defaults; the report says which was used.
+The analyzer's other refusal, a stamp more than 1 s ahead of its clock, depends on the
+live clock and is not repeated here.
+"""
+
+from collections import deque
+from dataclasses import asdict, dataclass, field
+import math
+
+import numpy as np
+
+from ..core import thesis
+from ..core.metrics import (bandwidth_3db_hz, CycleAnalyzer, frequency_response, inner_mean,
+                            phase_crossing_hz, phase_deg, resonance_hz, spec_check, step_info)
+from .reader import BagError, decode_joint_state, joint_state_entry, joint_state_stamp_ns
+from .recorder import jsonable
+
+JOINT_STATE = 'sensor_msgs/msg/JointState'
+PARAMETER_EVENT = 'rcl_interfaces/msg/ParameterEvent'
+CYCLE_KINDS = ('sine', 'triangle', 'ramp')
+KINDS = CYCLE_KINDS + ('step', 'chirp')
+INPUTS = ('reference', 'drive', 'piezo_voltage')
+OUTPUTS = ('laser', 'strain_gauge')
+# The hysteresis_analyzer node's defaults (nodes/hysteresis_analyzer.SPECS; a test keeps
+# them equal), repeated so the offline analysis runs without rclpy.
+DEFAULT_INPUT = 'reference'
+DEFAULT_OUTPUT = 'laser'
+DEFAULT_SAMPLE_RATE_HZ = thesis.LASER_RATE_HZ
+# What the analyzer refuses as input (nodes/common.py; the test keeps them equal).
+MAX_DISPLACEMENT_M = 1e-3
+MAX_VOLTAGE_V = 1e3
+# The figures of the online `analysis` topic (nodes/hysteresis_analyzer.FIGURES).
+ONLINE_FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
+                  'max_tracking_error', 'rms_tracking_error', 'peak_to_peak')
+MAX_LOOP_CYCLES = 10          # loops drawn (the first cycles)
+LOOP_POINTS = 2000            # points per drawn loop
+TIME_POINTS = 20000           # points per time-series curve
+
+
+class AnalysisError(Exception):
+    """A bag that holds a run but not what the analysis needs (one-line message)."""
+
+
+# ---------------------------------------------------------------------------- settings
+
+@dataclass
+class Settings:
+    """What to analyse and how; ``sources`` tells where each value came from."""
+
+    kind: str
+    period_s: float = None
+    input_signal: str = DEFAULT_INPUT
+    output_signal: str = DEFAULT_OUTPUT
+    sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ
+    t_step_s: float = 0.0
+    unit: str = 'm'
+    namespace: str = ''
+    sim_time: bool = False
+    close_last_cycle: bool = False
+    sources: dict = field(default_factory=dict)
+
+    @property
+    def grid_ns(self):
+        return int(round(1e9 / self.sample_rate_hz)) if self.sample_rate_hz > 0.0 else 0
+
+
+def _derived_period(ref):
+    kind = ref.get('kind')
+    if kind in ('sine', 'triangle') and ref.get('frequency_hz'):
+        return 1.0 / float(ref['frequency_hz'])
+    if kind == 'ramp' and ref.get('leg_s'):
+        return 2.0 * float(ref['leg_s'])
+    return None
+
+
+def resolve_settings(run_info, events=None, overrides=None, namespace=''):
+    """Resolve the Settings from overrides, run_info, the parameter snapshot, events.
+
+    ``events``: {node: {name: value}} from /parameter_events (parameter_event_values);
+    ``overrides``: keys of Settings given by the caller (None values ignored).
+    Raises AnalysisError when the kind of reference cannot be found anywhere.
+    """
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    analysis = dict(run_info.get('analysis') or {})
+    snapshot = run_info.get('parameters') or {}
+    events = events or {}
+    ns = overrides.get('namespace', analysis.get('namespace', namespace)) or ''
+    layers = [('override', overrides), ('run_info.analysis', analysis)]
+    node_layers = []
+    for label, store in (('run_info.parameters', snapshot), ('parameter_events', events)):
+        node_layers.append((label, store.get(f'{ns}/hysteresis_analyzer') or {},
+                            store.get(f'{ns}/reference_generator') or {}))
+
+    sources = {}
+
+    def pick(key, analyzer_key=None, reference_key=None, default=None):
+        for label, layer in layers:
+            if layer.get(key) is not None:
+                sources[key] = label
+                return layer[key]
+        for label, ana, ref in node_layers:
+            if analyzer_key and ana.get(analyzer_key) is not None:
+                sources[key] = f'{label} {ns}/hysteresis_analyzer'
+                return ana[analyzer_key]
+            if reference_key and ref.get(reference_key) is not None:
+                sources[key] = f'{label} {ns}/reference_generator'
+                return ref[reference_key]
+        sources[key] = 'default'
+        return default
+
+    kind = pick('kind', reference_key='kind')
+    if kind is None:
+        raise AnalysisError('cannot tell which analysis applies: the bag has no run_info '
+                            'analysis settings, no reference_generator parameters and no '
+                            'parameter events (give --kind)')
+    if kind not in KINDS:
+        raise AnalysisError(f'unknown reference kind {kind!r} (one of {", ".join(KINDS)})')
+    period = pick('period_s', analyzer_key='period_s')
+    if period is None:
+        for label, _, ref in node_layers:
+            period = _derived_period(ref)
+            if period is not None:
+                sources['period_s'] = f'{label} {ns}/reference_generator'
+                break
+    s = Settings(
+        kind=kind, period_s=None if period is None else float(period),
+        input_signal=pick('input_signal', 'input_signal', default=DEFAULT_INPUT),
+        output_signal=pick('output_signal', 'output_signal', default=DEFAULT_OUTPUT),
+        sample_rate_hz=float(pick('sample_rate_hz', 'sample_rate_hz',
+                                  default=DEFAULT_SAMPLE_RATE_HZ)),
+        t_step_s=float(pick('t_step_s', reference_key='t_step', default=0.0)),
+        unit=pick('unit', reference_key='unit', default='m'),
+        sim_time=bool(pick('sim_time', 'use_sim_time', default=False)),
+        namespace=ns, close_last_cycle=bool(overrides.get('close_last_cycle', False)),
+        sources=sources)
+    if s.input_signal not in INPUTS:
+        raise AnalysisError(f'input_signal {s.input_signal!r} is not one of {", ".join(INPUTS)}')
+    if s.output_signal not in OUTPUTS:
+        raise AnalysisError(f'output_signal {s.output_signal!r} is not one of '
+                            f'{", ".join(OUTPUTS)}')
+    if kind in CYCLE_KINDS and not (s.period_s and s.period_s > 0.0):
+        raise AnalysisError(f'a {kind} run needs its period: no period_s in run_info, '
+                            'analyzer or reference parameters (give --period)')
+    if not s.sample_rate_hz >= 0.0:
+        raise AnalysisError(f'sample_rate_hz must be >= 0, got {s.sample_rate_hz!r}')
+    return s
+
+
+def _parameter_value(v):
+    # rcl_interfaces/ParameterValue: the field named by its type (ParameterType constants).
+    fields = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
+              5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
+              8: 'double_array_value', 9: 'string_array_value'}
+    name = fields.get(int(v.type))
+    return None if name is None else jsonable(getattr(v, name))
+
+
+def parameter_event_values(bag, topic='/parameter_events'):
+    """({node: {name: value at first sight}}, [changes]) from the bag's /parameter_events.
+
+    The value at first sight is the declaration (new_parameters) when the recording saw
+    it, else the first change; changes are every changed_parameters entry, as dicts of
+    log time (ns), node, name and value.
+    """
+    first = {}
+    changes = []
+    if topic not in bag.topics:
+        return first, changes
+    for _, msgtype, t_log, raw in bag.messages([topic]):
+        ev = bag.deserialize(raw, msgtype)
+        values = first.setdefault(ev.node, {})
+        for p in ev.new_parameters:
+            values.setdefault(p.name, _parameter_value(p.value))
+        for p in ev.changed_parameters:
+            value = _parameter_value(p.value)
+            values.setdefault(p.name, value)
+            changes.append({'log_time_ns': int(t_log), 'node': ev.node, 'name': p.name,
+                            'value': value})
+    return first, changes
+
+
+# ------------------------------------------------------------------------------ pairing
+
+class SamplePairer:
+    """Join measurement, input and reference by identical stamp, in stamp order.
+
+    The hysteresis_analyzer node keeps dicts keyed by stamp; here each topic is a queue
+    (one publisher per topic delivers its stamps in order), so the join is a merge that
+    waits until every stream it needs has reached a stamp, whatever the order the topics
+    were interleaved in the bag. ``emit(t_ns, x, y, r)`` gets each sample: x the input,
+    y the output, r the displacement reference (nan if there is none).
+    """
+
+    def __init__(self, input_signal, emit, has_reference=True, has_drive=True):
+        self.input = input_signal
+        self.emit = emit
+        self.m = deque()
+        self.r = deque()
+        self.d = deque()
+        self.m_last = self.r_last = self.d_last = -1
+        self.r_ended = not has_reference
+        self.d_ended = not has_drive
+        self.duplicates = 0
+        self.unpaired = 0
+        self.refused = 0
+
+    def measurement(self, t_ns, y, v):
+        if t_ns <= self.m_last:
+            self.duplicates += 1
+            return
+        self.m_last = t_ns
+        if math.isfinite(y):
+            self.m.append((t_ns, y, v))
+            self._drain()
+
+    def reference(self, t_ns, position, effort):
+        if t_ns <= self.r_last:
+            self.duplicates += 1
+            return
+        self.r_last = t_ns
+        self.r.append((t_ns, position, effort))
+        self._drain()
+
+    def drive(self, t_ns, effort):
+        if t_ns <= self.d_last:
+            self.duplicates += 1
+            return
+        self.d_last = t_ns
+        self.d.append((t_ns, effort))
+        self._drain()
+
+    def finish(self):
+        self.r_ended = self.d_ended = True
+        self._drain()
+
+    def _drain(self):
+        m, r, d = self.m, self.r, self.d
+        by_drive = self.input == 'drive'
+        while m:
+            t, y, v = m[0]
+            if self.r_last < t and not self.r_ended:
+                return
+            if by_drive and self.d_last < t and not self.d_ended:
+                return
+            m.popleft()
+            while r and r[0][0] < t:
+                r.popleft()
+            pos = eff = math.nan
+            if r and r[0][0] == t:
+                _, pos, eff = r.popleft()
+            if self.input == 'reference':
+                x = pos if math.isfinite(pos) else eff
+            elif by_drive:
+                while d and d[0][0] < t:
+                    d.popleft()
+                if not (d and d[0][0] == t):
+                    self.unpaired += 1
+                    continue
+                x = d.popleft()[1]
+            else:
+                x = v
+            if math.isfinite(x):
+                self.emit(t, x, y, pos)
+            else:
+                self.unpaired += 1
+
+
+class Decimator:
+    """Keep at most about ``points`` evenly strided rows of a stream of unknown length."""
+
+    def __init__(self, points):
+        self.points = int(points)
+        self.stride = 1
+        self.n = 0
+        self.rows = []
+
+    def add(self, row):
+        if self.n % self.stride == 0:
+            self.rows.append(row)
+            if len(self.rows) >= 2 * self.points:
+                self.rows = self.rows[::2]
+                self.stride *= 2
+        self.n += 1
+
+    def array(self, columns):
+        if not self.rows:
+            return np.empty((0, columns))
+        return np.asarray(self.rows, dtype=float)
+
+
+# ----------------------------------------------------------------------------- topics
+
+def find_topics(topics, namespace=None):
+    """Map the roles (measurement, reference, drive, analysis) to the bag's topic names.
+
+    With ``namespace`` None a single ``*/measurement`` topic sets it; several (two
+    actuators in one bag) need it given.
+    """
+    if namespace is None:
+        cands = sorted(t for t in topics if t.rsplit('/', 1)[-1] == 'measurement')
+        if not cands:
+            raise AnalysisError('bag has no measurement topic (topics: '
+                                + (', '.join(sorted(topics)) or 'none') + ')')
+        if len(cands) > 1:
+            raise AnalysisError('bag has several measurement topics (' + ', '.join(cands)
+                                + '): give the namespace')
+        namespace = cands[0].rsplit('/', 1)[0]
+    namespace = namespace.rstrip('/')
+    out = {}
+    for role in ('measurement', 'reference', 'drive', 'analysis'):
+        name = f'{namespace}/{role}'
+        if name in topics:
+            msgtype = topics[name][0]
+            if msgtype != JOINT_STATE:
+                raise AnalysisError(f'topic {name} has type {msgtype}, expected {JOINT_STATE}')
+            out[role] = name
+    if 'measurement' not in out:
+        raise AnalysisError(f'bag has no topic {namespace}/measurement')
+    return namespace, out
+
+
+# ------------------------------------------------------------------------------ analysis
+
+class _Run:
+    """State of one streaming pass."""
+
+    def __init__(self, settings):
+        self.s = settings
+        self.t0_ns = None
+        self.n_samples = 0
+        self.times = Decimator(TIME_POINTS)
+        self.cycles = None
+        self.loops = {}
+        self.loop_stride = 1
+        self.loop_seen = {}
+        self.t_ns = []
+        self.t = []
+        self.x = []
+        self.y = []
+        self.reference_unit = None
+        if settings.kind in CYCLE_KINDS:
+            self.cycles = CycleAnalyzer(settings.period_s)
+            fs = settings.sample_rate_hz or 0.0
+            per_cycle = settings.period_s * fs if fs > 0.0 else None
+            if per_cycle:
+                self.loop_stride = max(1, int(math.ceil(per_cycle / LOOP_POINTS)))
+
+    def sample(self, t_ns, x, y, r):
+        t = (t_ns - self.t0_ns) * 1e-9
+        self.n_samples += 1
+        self.times.add((t, x, y, r))
+        if self.cycles is not None:
+            self.cycles.add(t, x, y, r if math.isfinite(r) else None)
+            k = math.floor(t / self.s.period_s)
+            if 0 <= k < MAX_LOOP_CYCLES:
+                seen = self.loop_seen.get(k, 0)
+                if seen % self.loop_stride == 0:
+                    self.loops.setdefault(k, []).append((x, y))
+                self.loop_seen[k] = seen + 1
+        else:
+            self.t_ns.append(t_ns)
+            self.t.append(t)
+            self.x.append(x)
+            self.y.append(y)
+
+
+def _stream(bag, roles, settings, run, online, pairer):
+    wanted = {roles[k]: k for k in roles}
+    grid = settings.grid_ns
+    stamp = joint_state_stamp_ns
+    early = []      # input messages logged before the first measurement
+    for topic, msgtype, _, raw in bag.messages(list(wanted)):
+        role = wanted[topic]
+        try:
+            if role == 'analysis':
+                d = _decode(bag, msgtype, raw)
+                online.append(dict(zip(d[1], d[2])))
+                continue
+            t_ns = stamp(raw)
+            if run.t0_ns is None:
+                if role != 'measurement':
+                    early.append((role, t_ns, msgtype, raw))
+                    continue
+                # As online: simulated time counts from 0, wall time from the first sample.
+                run.t0_ns = 0 if settings.sim_time else t_ns
+                for item in early:
+                    if not (grid and (item[1] - run.t0_ns) % grid):
+                        _feed(bag, settings, run, pairer, *item)
+                early = None
+            if grid and (t_ns - run.t0_ns) % grid:
+                continue
+            _feed(bag, settings, run, pairer, role, t_ns, msgtype, raw)
+        except (IndexError, ValueError, UnicodeDecodeError) as e:   # struct.error: ValueError
+            raise BagError(f'{bag.path}: malformed {msgtype} message on {topic}: {e}') from None
+    pairer.finish()
+
+
+def _decode(bag, msgtype, raw):
+    return decode_joint_state(raw) or _slow_decode(bag, raw, msgtype)
+
+
+def _feed(bag, settings, run, pairer, role, t_ns, msgtype, raw):
+    _, names, position, effort = _decode(bag, msgtype, raw)
+    if role == 'measurement':
+        out = settings.output_signal
+        y = joint_state_entry(names, position, out)
+        v = joint_state_entry(names, effort, out)
+        # The analyzer's input guard: a sample needs a sane output and piezo voltage.
+        if abs(y) <= MAX_DISPLACEMENT_M and abs(v) <= MAX_VOLTAGE_V:
+            pairer.measurement(t_ns, y, v)
+        else:
+            pairer.refused += 1
+    elif role == 'reference':
+        pos = joint_state_entry(names, position, 'reference')
+        eff = joint_state_entry(names, effort, 'reference')
+        if abs(pos) > MAX_DISPLACEMENT_M:
+            pairer.refused += 1
+            return
+        if run.reference_unit is None and (math.isfinite(pos) or math.isfinite(eff)):
+            run.reference_unit = 'm' if math.isfinite(pos) else 'V'
+        pairer.reference(t_ns, pos, eff)
+    else:
+        pairer.drive(t_ns, joint_state_entry(names, effort, 'drive'))
+
+
+def _slow_decode(bag, raw, msgtype):
+    m = bag.deserialize(raw, msgtype)
+    return (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, list(m.name),
+            tuple(m.position), tuple(m.effort))
+
+
+def _figure(values):
+    v = [float(x) for x in values]
+    finite = [x for x in v if math.isfinite(x)]
+    return {'mean': inner_mean(v) if v else None, 'max': max(finite) if finite else None,
+            'per_cycle': v}
+
+
+def _compare_online(online, results):
+    """How the offline per-cycle figures compare with the online `analysis` messages."""
+    by_index = {r.index: r for r in results}
+    worst = 0.0
+    agrees = bool(online)
+    rows = []
+    for msg in online:
+        rows.append({k: msg.get(k) for k in ONLINE_FIGURES})
+        r = by_index.get(int(msg.get('cycle', -1)))
+        if r is None:
+            agrees = False
+            continue
+        for key in ONLINE_FIGURES[1:]:
+            a, b = float(msg.get(key, math.nan)), float(getattr(r, key))
+            if math.isnan(a) and math.isnan(b):
+                continue
+            diff = abs(a - b) / max(abs(a), abs(b), 1e-300)
+            worst = max(worst, diff)
+            if not diff <= 1e-9:
+                agrees = False
+    return {'cycles': len(online), 'agrees': agrees, 'max_relative_difference': worst,
+            'per_cycle': rows}
+
+
+def _spec_rows(kind, report):
+    rows = []
+    if kind in CYCLE_KINDS:
+        rows.append(spec_check('hysteresis_percent (Table 5: < 3 %)',
+                               _num(report['hysteresis_percent']['mean']),
+                               thesis.SPEC_HYSTERESIS_PERCENT))
+        rows.append(spec_check('peak_to_peak_m (Table 5: stroke within +-15 um)',
+                               _num(report['peak_to_peak_m']['max']),
+                               2.0 * thesis.SPEC_STROKE_M))
+    elif kind == 'step':
+        for name, limit, label in (
+                ('rise_time_s', thesis.SPEC_RISE_TIME_S, 'Table 7: < 2 ms'),
+                ('settling_time_s', thesis.SPEC_SETTLING_TIME_S, 'Table 7: < 5 ms at 1 %'),
+                ('overshoot_percent', thesis.SPEC_OVERSHOOT_PERCENT, 'Table 7: < 10 %'),
+                ('undershoot_percent', thesis.SPEC_UNDERSHOOT_PERCENT, 'Table 7: < 1 %')):
+            rows.append(spec_check(f'{name} ({label})', _num(report[name]), limit))
+    else:
+        rows.append(spec_check('bandwidth_3db_hz (Table 7: > 150 Hz at -3 dB)',
+                               _num(report['bandwidth_3db_hz']), thesis.SPEC_BANDWIDTH_HZ,
+                               'min'))
+        rows.append(spec_check('phase_90_hz (Table 7: > 150 Hz at 90 deg)',
+                               _num(report['phase_90_hz']), thesis.SPEC_BANDWIDTH_HZ, 'min'))
+        rows.append(spec_check('resonance_hz (Table 5: > 500 Hz)',
+                               _num(report['resonance_hz']), thesis.SPEC_RESONANCE_HZ, 'min'))
+    return rows
+
+
+def _num(v):
+    return math.nan if v is None else float(v)
+
+
+def empty_report():
+    """Every report.json key, with null for what an analysis does not measure."""
+    none = {'mean': None, 'max': None, 'per_cycle': []}
+    return {'kind': None, 'hysteresis_percent': dict(none),
+            'hysteresis_input_axis_percent': dict(none), 'max_tracking_error_m': dict(none),
+            'rms_tracking_error_m': dict(none), 'peak_to_peak_m': dict(none),
+            'rise_time_s': None, 'settling_time_s': None, 'overshoot_percent': None,
+            'undershoot_percent': None, 'bandwidth_3db_hz': None, 'phase_90_hz': None,
+            'resonance_hz': None, 'resonance_peak_db': None, 'spec': [], 'settings': {},
+            'samples': 0, 'online_analysis': None, 'parameter_changes': [], 'problems': [],
+            'bag': {}, 'run_info': {}, 'plots': []}
+
+
+def analyze(bag, overrides=None):
+    """Analyse an open Bag; return (report dict, plot data dict)."""
+    overrides = dict(overrides or {})
+    run_info = bag.run_info()
+    namespace, roles = find_topics(bag.topics, overrides.pop('namespace', None))
+    events, changes = parameter_event_values(bag)
+    settings = resolve_settings(run_info, events, overrides, namespace)
+    if settings.input_signal == 'reference' and 'reference' not in roles:
+        raise AnalysisError(f'bag has no topic {namespace}/reference (the input signal)')
+    if settings.input_signal == 'drive' and 'drive' not in roles:
+        raise AnalysisError(f'bag has no topic {namespace}/drive (the input signal)')
+    stream_roles = {k: v for k, v in roles.items()
+                    if k != 'drive' or settings.input_signal == 'drive'}
+
+    run = _Run(settings)
+    online = []
+    pairer = SamplePairer(settings.input_signal, run.sample,
+                          has_reference='reference' in stream_roles,
+                          has_drive='drive' in stream_roles)
+    _stream(bag, stream_roles, settings, run, online, pairer)
+    if run.n_samples == 0:
+        raise AnalysisError(f'no {settings.output_signal} samples paired with the '
+                            f'{settings.input_signal} in the bag')
+
+    report = empty_report()
+    report['kind'] = settings.kind
+    report['samples'] = run.n_samples
+    report['settings'] = asdict(settings)
+    report['parameter_changes'] = changes
+    report['run_info'] = run_info
+    report['bag'] = {'path': str(bag.path), 'complete': bag.complete, 'note': bag.note,
+                     'topics': {t: n for t, (_, n) in sorted(bag.topics.items())},
+                     'duplicate_stamps': pairer.duplicates, 'unpaired': pairer.unpaired,
+                     'refused': pairer.refused}
+    unit = run.reference_unit or settings.unit
+    data = {'settings': settings, 'unit': unit, 'times': run.times.array(4)}
+
+    if settings.kind in CYCLE_KINDS:
+        if settings.close_last_cycle:
+            run.cycles.finish()
+        results = run.cycles.results
+        report['hysteresis_percent'] = _figure(r.hysteresis_percent for r in results)
+        report['hysteresis_input_axis_percent'] = _figure(
+            r.hysteresis_input_axis_percent for r in results)
+        report['max_tracking_error_m'] = _figure(r.max_tracking_error for r in results)
+        report['rms_tracking_error_m'] = _figure(r.rms_tracking_error for r in results)
+        report['peak_to_peak_m'] = _figure(r.peak_to_peak for r in results)
+        report['cycles'] = [{'index': r.index, 't_start_s': r.t_start, 't_end_s': r.t_end,
+                             'samples': r.n_samples} for r in results]
+        if online:
+            report['online_analysis'] = _compare_online(online, results)
+        if not results:
+            report['problems'].append('no complete cycle in the bag')
+        data['loops'] = {k: np.asarray(v) for k, v in sorted(run.loops.items())}
+        data['cycles_total'] = len(results)
+    elif settings.kind == 'step':
+        t, y = np.asarray(run.t), np.asarray(run.y)
+        try:
+            info = step_info(t, y, settings.t_step_s, band=thesis.SPEC_SETTLING_BAND)
+        except ValueError as e:
+            info = None
+            report['problems'].append(f'step_info: {e}')
+        if info is not None:
+            for k in ('rise_time_s', 'settling_time_s', 'overshoot_percent',
+                      'undershoot_percent'):
+                report[k] = info[k]
+            report['step'] = info
+        data['step'] = {'t': t, 'y': y, 'info': info, 't_step': settings.t_step_s}
+    else:
+        t, x, y = np.asarray(run.t), np.asarray(run.x), np.asarray(run.y)
+        fs = settings.sample_rate_hz
+        if not fs > 0.0 and t.size > 1:
+            # Every step: the rate from the integer stamps, exact for a fixed step.
+            fs = 1e9 / float(np.median(np.diff(np.asarray(run.t_ns))))
+        if t.size < 16:
+            report['problems'].append(f'chirp: only {t.size} samples')
+        else:
+            f, h, coh = frequency_response(x, y, fs)
+            report['bandwidth_3db_hz'] = bandwidth_3db_hz(f, h, coherence=coh)
+            report['phase_90_hz'] = phase_crossing_hz(f, h, -90.0, coherence=coh)
+            report['resonance_hz'], report['resonance_peak_db'] = resonance_hz(
+                f, h, coherence=coh)
+            data['bode'] = {'f': f, 'H': h, 'coherence': coh,
+                            'phase_deg': phase_deg(h) if f.size else f}
+    report['spec'] = _spec_rows(settings.kind, report)
+    return jsonable(report), data

@@ -1,0 +1,384 @@
+"""identify: fit the Bouc-Wen stack and the linear dynamics from recorded bags.
+
+    ros2 run piezo_flapper_ros identify <bag> [<bag>...] --out params.yaml [options]
+
+Positional bags are open-loop hysteresis runs (sine, triangle, ramp of the piezo voltage);
+bags whose recorded scenario is a chirp or a step, and those given with --dynamics, give
+the mode frequency, damping ratio and static gain. --validate bags are held out: the final
+model is only evaluated on them. params.yaml is a ROS 2 parameter file keyed by node
+(/plant_simulator, /bouc_wen_compensator; --target sets the namespace) for --ros-args
+--params-file or `ros2 param load`; a running compensator accepts the whole set live.
+--per-frequency also writes one file per run (Table 15) and reports how the parameters
+drift with frequency.
+Exit status: 0 fitted, 1 fitted but a check failed (held-out error, invertibility),
+2 bad input.
+"""
+
+import argparse
+import json
+import math
+from pathlib import Path
+import sys
+
+import numpy as np
+
+from .core import identification as ident
+from .core.plant import PlantParams
+
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+SENSORS = ('laser', 'strain_gauge')
+DYNAMIC_KINDS = ('chirp', 'step')
+# The model must reproduce a held-out run to this fraction of its full stroke (issue 7).
+VALIDATION_LIMIT_PERCENT = 1.0
+
+
+class IdentifyError(ValueError):
+    """Input that cannot be identified from, with a one-line reason."""
+
+
+# ------------------------------------------------------------------- bags to runs
+
+def _topic(bag, name, namespace):
+    wanted = f'{namespace.rstrip("/")}/{name}' if namespace else None
+
+    def matches(t):
+        if wanted:
+            return t == wanted
+        return t.lstrip('/') == name or t.endswith('/' + name)
+
+    found = [t for t in bag.topics if matches(t)]
+    if not found:
+        return None
+    if len(found) > 1:
+        raise IdentifyError(f'{bag.path}: several {name} topics ({", ".join(found)}); '
+                            'choose one with --namespace')
+    return found[0]
+
+
+def _joint_states(bag, topic):
+    """{stamp ns: (names, position, effort)} of a JointState topic, first copy per stamp."""
+    from .bag.reader import decode_joint_state
+    out = {}
+    for _, msgtype, _, raw in bag.messages([topic]):
+        m = decode_joint_state(raw)
+        if m is None:
+            msg = bag.deserialize(raw, msgtype)
+            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            m = (stamp, list(msg.name), tuple(msg.position), tuple(msg.effort))
+        out.setdefault(m[0], m[1:])
+    return out
+
+
+def _run_context(bag):
+    """Return (reference kind, frequency Hz, plant parameters) from the run_info."""
+    info = bag.run_info()
+    scenario = info.get('scenario') or {}
+    ref = (scenario.get('nodes') or {}).get('reference_generator') or {}
+    kind = str(ref.get('kind', '') or (info.get('analysis') or {}).get('reference_kind', ''))
+    freq = ref.get('frequency_hz')
+    plant = {}
+    for node, values in (info.get('parameters') or {}).items():
+        if node.rstrip('/').endswith('plant_simulator') and isinstance(values, dict):
+            plant = values
+    return kind, float(freq) if isinstance(freq, (int, float)) else math.nan, plant
+
+
+def load_run(path, sensor='laser', sensor_rate_hz=None, namespace='', label=None):
+    """Read one bag into an identification Run (piezo voltage and one sensor, SI).
+
+    The voltage is the measurement's effort (the piezo voltage the plant reports); a bag
+    without it falls back on `drive`, the command of the step before (the plant holds it
+    over the step). ``sensor_rate_hz`` keeps only the instants a sample-and-hold sensor
+    took a new value (default: the recorded plant_simulator `<sensor>_rate_hz`, 0 = every
+    sample).
+    """
+    from .bag.reader import BagError, joint_state_entry, open_bag
+    if sensor not in SENSORS:
+        raise IdentifyError(f'sensor must be one of {", ".join(SENSORS)}')
+    try:
+        with open_bag(path) as bag:
+            topic = _topic(bag, 'measurement', namespace)
+            if topic is None:
+                raise IdentifyError(f'{path}: no measurement topic')
+            meas = _joint_states(bag, topic)
+            drive_topic = _topic(bag, 'drive', namespace)
+            drive = _joint_states(bag, drive_topic) if drive_topic else {}
+            kind, freq, plant = _run_context(bag)
+    except BagError as e:
+        raise IdentifyError(str(e)) from None
+    if not meas:
+        raise IdentifyError(f'{path}: the measurement topic is empty')
+    stamps = np.array(sorted(meas), dtype=np.int64)
+    y = np.array([joint_state_entry(meas[s][0], meas[s][1], sensor) for s in stamps])
+    v = np.array([joint_state_entry(meas[s][0], meas[s][2], sensor) for s in stamps])
+    if not np.any(np.isfinite(v)):
+        if not drive:
+            raise IdentifyError(f'{path}: no piezo voltage (measurement effort) and no drive')
+        cmd = {s: joint_state_entry(m[0], m[2], 'drive') for s, m in drive.items()}
+        prev = np.concatenate(([stamps[0]], stamps[:-1]))
+        v = np.array([cmd.get(int(s), math.nan) for s in prev])
+    if not np.any(np.isfinite(y)):
+        raise IdentifyError(f'{path}: no {sensor} readings in the measurement topic')
+    t = (stamps - stamps[0]) * 1e-9
+    if sensor_rate_hz is None:
+        sensor_rate_hz = float(plant.get(f'{sensor}_rate_hz', 0.0) or 0.0)
+    keep = ident.sensor_instants(t, sensor_rate_hz)
+    name = label or Path(path).name
+    try:
+        return ident.Run(t[keep], v[keep], y[keep], label=name, kind=kind, frequency_hz=freq)
+    except ValueError as e:
+        raise IdentifyError(f'{path}: {e}') from None
+
+
+# ------------------------------------------------------------- parameter files
+
+def node_key(node, namespace=''):
+    """Return the file key of a node: '/<namespace>/<node>' ('/**' for any namespace).
+
+    rcl matches '/**/<node>' for --params-file in any namespace, but `ros2 param load`
+    (rclpy's parameter_dict_from_yaml_file) matches only the node's own full name or a
+    bare '/**': the default, the node's own name, serves both.
+    """
+    ns = namespace.strip().rstrip('/')
+    if ns and not ns.startswith('/'):
+        ns = '/' + ns
+    return f'{ns}/{node}'
+
+
+def parameter_data(fit, dynamics=None, lever=None, namespace=''):
+    """Return the parameter file as a dict: the plant and (if invertible) compensator.
+
+    The plant gets the stack's own d and A (the fit's, i.e. measured over stroke_gain) and
+    coupling = stroke_gain / lever, so its coupling × lever is the stroke gain the fit
+    assumed; mode_hz and damping_ratio when a dynamics run was fitted. Keys are
+    node_key(<node>, namespace).
+    """
+    p = fit.params
+    lever = PlantParams().lever if lever is None else float(lever)
+    bw = {'bouc_wen_A': float(p.A), 'bouc_wen_B': float(p.B), 'bouc_wen_C': float(p.C),
+          'bouc_wen_d': float(p.d), 'bouc_wen_n': float(p.n)}
+    plant = dict(bw, coupling=float(fit.stroke_gain / lever), lever=lever)
+    if dynamics is not None:
+        plant['mode_hz'] = float(dynamics.mode_hz)
+        plant['damping_ratio'] = float(dynamics.damping_ratio)
+    out = {node_key('plant_simulator', namespace): {'ros__parameters': plant}}
+    if fit.invertibility_margin > 0.0:
+        out[node_key('bouc_wen_compensator', namespace)] = {
+            'ros__parameters': dict(bw, stroke_gain=float(fit.stroke_gain))}
+    return out
+
+
+def write_parameter_file(path, data, comment=''):
+    """Write a node-keyed ROS 2 parameter file, with `comment` lines on top."""
+    import yaml
+    text = ''.join(f'# {line}\n' if line else '#\n' for line in comment.splitlines())
+    text += yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
+    Path(path).write_text(text)
+
+
+def read_parameter_file(path):
+    """Return {node name: {parameter: value}} of a parameter file (namespaces dropped)."""
+    import yaml
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, dict):
+        raise IdentifyError(f'{path}: not a ROS 2 parameter file (top level is not a map)')
+    out = {}
+    for key, body in data.items():
+        values = (body or {}).get('ros__parameters') if isinstance(body, dict) else None
+        if not isinstance(values, dict):
+            raise IdentifyError(f'{path}: {key}: no ros__parameters map')
+        out[str(key).split('/')[-1]] = dict(values)
+    return out
+
+
+# ------------------------------------------------------------------------ report
+
+def _um(x):
+    return f'{x / ident.UM:.6g}'
+
+
+def report_lines(report):
+    """Human-readable lines of an identification report dict."""
+    f = report['fit']
+    se = f['stderr']
+    rel = f['relative_stderr_percent']
+    lines = [f"Bouc-Wen fit of {len(f['runs'])} run(s), {f['samples']} samples, "
+             f"{f['evaluations']} model evaluations, {f['seconds']:.2f} s",
+             f"  d = {_um(f['d'])} um/V (+- {_um(se['d'])}, {rel['d']:.2g} %)",
+             f"  A = {_um(f['A'])} um/V (+- {_um(se['A'])}, {rel['A']:.2g} %)",
+             f"  B = {f['B']:.6g} (+- {se['B']:.2g}, {rel['B']:.2g} %)",
+             f"  C = {f['C']:.6g} (+- {se['C']:.2g}, {rel['C']:.2g} %)",
+             f"  n = {f['n']:.6g}" + (f" (+- {se['n']:.2g})" if 'n' in se else ' (fixed)'),
+             f"  delay = {f['delay_s'] * 1e6:.4g} us (of the displacement after the voltage; "
+             'negative: it leads)',
+             f"  stroke gain (nozzle m per free-stroke m) = {f['stroke_gain']:.6g}, assumed",
+             f"  residual: rms {f['rms_percent_of_stroke']:.3g} %, max "
+             f"{f['max_percent_of_stroke']:.3g} % of full stroke (thesis: ~2 %, Sec. 3.4.5)",
+             f"  invertibility margin d - 2AB/(B+C) = {_um(f['invertibility_margin_m_per_v'])}"
+             f" um/V: " + ('compensator can invert it' if f['invertible'] else
+                           'NOT invertible, the compensator would refuse it')]
+    for q in f['per_run']:
+        lines.append(f"    {q['label']}: rms {q['rms_percent']:.3g} %, max "
+                     f"{q['max_percent']:.3g} % of {q['stroke_m'] * 1e6:.4g} um")
+    for q in report.get('validation', []):
+        verdict = 'ok' if q['passed'] else 'FAILED'
+        lines.append(f"  held out {q['label']} ({q['frequency_hz']:.4g} Hz): rms "
+                     f"{q['rms_percent']:.3g} %, max {q['max_percent']:.3g} % of stroke "
+                     f"(limit {VALIDATION_LIMIT_PERCENT} %): {verdict}")
+    dyn = report.get('dynamics')
+    if dyn:
+        lines.append(f"Dynamics from {dyn['run']}: mode {dyn['mode_hz']:.5g} Hz "
+                     f"(+- {dyn['stderr']['mode_hz']:.2g}), damping ratio "
+                     f"{dyn['damping_ratio']:.4g} (+- {dyn['stderr']['damping_ratio']:.2g}), "
+                     f"static gain {dyn['static_gain']:.5g} {dyn['static_gain_unit']}, "
+                     f"residual {dyn['rms_percent_of_stroke']:.3g} % of stroke")
+    drift = report.get('drift')
+    if drift:
+        lines.append('Per-frequency fits (Table 15 style):')
+        head = '  ' + ' '.join(f'{lab:>14}' for lab in drift['labels'])
+        lines.append('  f (Hz)       ' + ' '.join(f'{q:>14.4g}' for q in drift['frequencies_hz']))
+        lines.append('  param' + head[5:])
+        for k, e in drift['parameters'].items():
+            unit = 1.0 / ident.UM if k in ('d', 'A') else 1.0
+            vals = ' '.join(f'{q * unit:>14.5g}' for q in e['values'])
+            slope = e.get('slope_per_decade')
+            tail = (f"  spread {e['spread_percent']:.3g} %"
+                    + (f", {slope * unit:+.3g}/decade" if slope is not None else '')
+                    + (' (beyond noise)' if e['significant'] else ' (within noise)'))
+            lines.append(f'  {k:<12} {vals}{tail}')
+    return lines
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# -------------------------------------------------------------------------- main
+
+def identify(hysteresis_runs, dynamics_runs=(), validation_runs=(), stroke_gain=None,
+             fit_n=False, per_frequency=False):
+    """Fit everything the CLI fits.
+
+    Returns (report dict, BoucWenFit, DynamicsFit or None, [(run, BoucWenFit)] per run).
+    """
+    g = PlantParams().stroke_gain if stroke_gain is None else float(stroke_gain)
+    if not hysteresis_runs:
+        raise IdentifyError('no open-loop hysteresis run to fit the Bouc-Wen model to')
+    fit = ident.fit_bouc_wen(hysteresis_runs, g, fit_n=fit_n)
+    report = {'fit': fit.summary(), 'validation': []}
+    for run in validation_runs:
+        q = ident.simulation_error(fit.params, run, g, delay_s=fit.delay_s)
+        q['passed'] = q['max_percent'] < VALIDATION_LIMIT_PERCENT
+        report['validation'].append(q)
+    dyn = None
+    if dynamics_runs:
+        dyn = ident.fit_dynamics(dynamics_runs[0], fit.params, g)
+        report['dynamics'] = dyn.summary()
+        report['dynamics']['linear_static_gain_m_per_v'] = ident.fit_dynamics(
+            dynamics_runs[0]).gain
+    per = []
+    if per_frequency:
+        fits = ident.fit_per_run(hysteresis_runs, g, fit_n=fit_n)
+        per = list(zip(hysteresis_runs, fits))
+        report['per_frequency'] = [f.summary() for f in fits]
+        report['drift'] = ident.drift_report(fits, hysteresis_runs, pooled=fit)
+    return report, fit, dyn, per
+
+
+def _comment(fit, dyn, sources):
+    f = fit
+    lines = ['Identified by piezo_flapper_ros identify from: ' + ', '.join(sources),
+             f'Bouc-Wen residual rms {f.rms_percent:.3g} %, max {f.max_percent:.3g} % of '
+             'full stroke; invertibility margin d - 2AB/(B+C) = '
+             f'{f.invertibility_margin / ident.UM:.4g} um/V',
+             f'Stroke gain (nozzle per free stroke) assumed: {f.stroke_gain:.6g}']
+    if dyn is not None:
+        lines.append(f'Mode {dyn.mode_hz:.5g} Hz, damping ratio {dyn.damping_ratio:.4g} '
+                     f'from {dyn.label}')
+    if f.invertibility_margin <= 0.0:
+        lines.append('Not invertible (d <= 2AB/(B+C)): no bouc_wen_compensator section.')
+    return '\n'.join(lines)
+
+
+def _per_frequency_path(out, run, index):
+    tag = ''.join(ch if ch.isalnum() or ch in '._-' else '_' for ch in run.label)
+    return out.with_name(f'{out.stem}_{index}_{tag}{out.suffix or ".yaml"}')
+
+
+def main(argv=None):
+    from rclpy.utilities import remove_ros_args
+    argv = remove_ros_args(sys.argv if argv is None else ['identify'] + list(argv))[1:]
+    ap = argparse.ArgumentParser(prog='identify', description=__doc__.split('\n')[0])
+    ap.add_argument('bags', nargs='+', help='open-loop hysteresis runs (bag directories)')
+    ap.add_argument('--out', required=True, help='parameter file to write (params.yaml)')
+    ap.add_argument('--dynamics', action='append', default=[],
+                    help='a chirp or step run for the mode (repeatable; the first is used)')
+    ap.add_argument('--validate', action='append', default=[],
+                    help='a held-out run the final model is checked on (repeatable)')
+    ap.add_argument('--per-frequency', action='store_true',
+                    help='also fit each run alone and report the drift with frequency')
+    ap.add_argument('--fit-n', action='store_true', help='fit the exponent n too (else 1)')
+    ap.add_argument('--stroke-gain', type=float, default=None,
+                    help='nozzle metres per metre of free stroke (default: the design '
+                         f'value coupling x lever = {PlantParams().stroke_gain:.4g})')
+    ap.add_argument('--sensor', choices=SENSORS, default='laser',
+                    help='displacement of the hysteresis runs (default laser)')
+    ap.add_argument('--dynamics-sensor', choices=SENSORS, default='strain_gauge',
+                    help='displacement of the dynamics runs (default strain_gauge, read '
+                         'every control step)')
+    ap.add_argument('--sensor-rate', type=float, default=None,
+                    help='sample rate of the hysteresis runs\' sensor, Hz (default: from the '
+                         'bag, else every sample)')
+    ap.add_argument('--namespace', default='', help='namespace of the actuator in the bags')
+    ap.add_argument('--target', default=None,
+                    help='namespace of the nodes the file is for (default: --namespace; '
+                         '"/**" for any, read by --params-file but not by ros2 param load)')
+    ap.add_argument('--report', default=None, help='also write the report as JSON here')
+    args = ap.parse_args(argv)
+    try:
+        hyst, dyn_runs = [], []
+        for path in args.bags:
+            run = load_run(path, args.sensor, args.sensor_rate, args.namespace)
+            if run.kind in DYNAMIC_KINDS:
+                dyn_runs.append(load_run(path, args.dynamics_sensor, None, args.namespace))
+            else:
+                hyst.append(run)
+        dyn_runs += [load_run(p, args.dynamics_sensor, None, args.namespace)
+                     for p in args.dynamics]
+        held = [load_run(p, args.sensor, args.sensor_rate, args.namespace)
+                for p in args.validate]
+        report, fit, dyn, per = identify(hyst, dyn_runs, held, args.stroke_gain,
+                                         args.fit_n, args.per_frequency)
+    except (IdentifyError, ValueError) as e:
+        print(f'identify: {e}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = Path(args.out)
+    sources = [Path(p).name for p in args.bags + args.dynamics]
+    target = args.namespace if args.target is None else args.target
+    write_parameter_file(out, parameter_data(fit, dyn, namespace=target),
+                         _comment(fit, dyn, sources))
+    report['parameter_files'] = [str(out)]
+    for i, (run, f) in enumerate(per):
+        path = _per_frequency_path(out, run, i)
+        write_parameter_file(path, parameter_data(f, dyn, namespace=target),
+                             _comment(f, dyn, [run.label]))
+        report['parameter_files'].append(str(path))
+    for line in report_lines(report):
+        print(line)
+    print('wrote ' + ', '.join(report['parameter_files']))
+    if args.report:
+        Path(args.report).write_text(json.dumps(_json_safe(report), indent=2, sort_keys=True))
+    ok = fit.invertibility_margin > 0.0 and all(q['passed'] for q in report['validation'])
+    return EXIT_OK if ok else EXIT_CHECK_FAILED
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""recorder: record a run into a rosbag2 bag (piezo_flapper_ros.bag.recorder.BagRecorder).
+
+    ros2 run piezo_flapper_ros recorder --ros-args -p output:=run1 -p storage:=mcap
+        -p topics:="['measurement', 'reference', '/parameter_events']"
+
+At start it waits for the topics, reads the full parameter set of the graph's nodes
+(snapshot_nodes, over their parameter services) into run_info, and records until
+Ctrl-C / SIGTERM, then closes the bag. Counters go out on ~/status
+(diagnostic_msgs/DiagnosticArray) every status_period_s of wall time. An existing
+output path is refused (one line on stderr, exit code 2).
+"""
+
+import json
+import os
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+
+from .common import Param, ParameterSet, run_node
+from ..bag.recorder import (BagRecorder, DEFAULT_CHUNK_BYTES, DEFAULT_DEPTH, DEFAULT_TOPICS,
+                            RecorderError, snapshot_parameters, STORAGES)
+
+GRAPH_NODES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator',
+               'pi_controller', 'hysteresis_analyzer')
+
+SPECS = [
+    Param('topics', list(DEFAULT_TOPICS), 'Topics to record; relative names resolve in this '
+          "node's namespace", read_only=True),
+    Param('output', '', "Bag directory to create ('': rosbag2_<date>-<time> in the working "
+          'directory); an existing path is refused', read_only=True),
+    Param('storage', 'mcap', 'rosbag2 storage plugin', choices=tuple(STORAGES),
+          read_only=True),
+    Param('wait_for_topics_s', 10.0, 'How long to wait for every topic to appear', 's',
+          min=0.0, max=3600.0, read_only=True),
+    Param('chunk_bytes', DEFAULT_CHUNK_BYTES, 'MCAP: close and flush a chunk at this size '
+          '(what a SIGKILL can lose at most)', 'bytes', min=1024, max=2**30, read_only=True),
+    Param('flush_period_s', 0.5, 'Also flush this often (MCAP: close the chunk; sqlite3: '
+          'commit); 0: by size only', 's', min=0.0, max=3600.0, read_only=True),
+    Param('depth', DEFAULT_DEPTH, 'Subscription queue depth (0: keep all, lossless for '
+          'reliable topics)', '', min=0, max=1000000, read_only=True),
+    Param('snapshot', True, 'Store the parameters of snapshot_nodes in run_info at start',
+          read_only=True),
+    Param('snapshot_nodes', list(GRAPH_NODES), 'Nodes whose parameters are stored; relative '
+          "names resolve in this node's namespace", read_only=True),
+    Param('snapshot_timeout_s', 5.0, 'How long to wait for the nodes to answer, in all', 's',
+          min=0.0, max=600.0, read_only=True),
+    Param('run_info', '{}', 'JSON object stored as run_info (scenario, analysis settings)',
+          read_only=True),
+    Param('status_period_s', 0.5, 'Publish ~/status this often, wall time (0: never)', 's',
+          min=0.0, max=3600.0, read_only=True),
+]
+
+
+def _validate(values):
+    try:
+        info = json.loads(values['run_info'])
+    except ValueError as e:
+        return f'run_info is not JSON: {e}'
+    if not isinstance(info, dict):
+        return 'run_info must be a JSON object'
+    return ''
+
+
+class RecorderNode(Node):
+
+    def __init__(self, **kwargs):
+        self.recorder = None
+        super().__init__('recorder', **kwargs)
+        self.params = ParameterSet(self, SPECS, _validate)
+        p = self.params
+        output = p['output'] or time.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
+        if os.path.lexists(output):
+            # Before the snapshot and the wait for topics: refuse at once.
+            raise RecorderError(f'{output} exists already; not overwriting it')
+        parameters = None
+        if p['snapshot']:
+            names = [self._node_fq(n) for n in p['snapshot_nodes'] if n]
+            parameters = snapshot_parameters(self, names, p['snapshot_timeout_s'],
+                                             skip_missing=True)
+            absent = [n for n in names if n not in parameters]
+            if absent:
+                self.get_logger().warning('no parameters from ' + ', '.join(absent))
+        self.recorder = BagRecorder(
+            self, output, p['topics'], p['storage'], json.loads(p['run_info']), parameters,
+            wait_s=p['wait_for_topics_s'], chunk_bytes=p['chunk_bytes'],
+            flush_period_s=p['flush_period_s'], depth=p['depth'])
+        self.status_pub = None
+        if p['status_period_s'] > 0.0:
+            self.status_pub = self.create_publisher(DiagnosticArray, '~/status', 10)
+            self.create_timer(p['status_period_s'], self._publish_status,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.get_logger().info(f'recording {len(self.recorder.topics)} topics into {output}')
+
+    def _node_fq(self, name):
+        if name.startswith('/'):
+            return name
+        ns = self.get_namespace().rstrip('/')
+        return f'{ns}/{name}'
+
+    def _publish_status(self):
+        s = self.recorder.status()
+        st = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id='recorder',
+                              level=DiagnosticStatus.OK if s['open'] else DiagnosticStatus.WARN,
+                              message=s['path'])
+        st.values = [KeyValue(key=k, value=str(s[k]))
+                     for k in ('written', 'flushed', 'flushes')]
+        st.values += [KeyValue(key=f'received {t}', value=str(n))
+                      for t, n in s['received'].items()]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.status_pub.publish(arr)
+
+    def destroy_node(self):
+        # Ctrl-C / SIGTERM end the spin; the bag is finished before the node goes.
+        if self.recorder is not None:
+            self.recorder.close()
+        super().destroy_node()
+
+
+def main(args=None):
+    run_node(RecorderNode, args)
+
+
+if __name__ == '__main__':
+    main()

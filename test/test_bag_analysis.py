@@ -1,0 +1,465 @@
+"""Offline analysis of bags: synthetic runs with known answers, settings, CLI and bad bags.
+
+The bags are written with rosbags (piezo_flapper_ros.bag.recorder.write_bag); no ROS graph
+runs here (test_bag_recorder.py records real runs).
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rosbags.typesys import get_typestore, Stores
+from scipy import signal
+
+from piezo_flapper_ros import analyze as cli
+from piezo_flapper_ros.bag import analysis
+from piezo_flapper_ros.bag.analysis import AnalysisError, resolve_settings
+from piezo_flapper_ros.bag.reader import decode_joint_state, encode_joint_state, open_bag
+from piezo_flapper_ros.bag.recorder import write_bag
+from piezo_flapper_ros.core import thesis
+from piezo_flapper_ros.core.metrics import (analyze_cycles, bandwidth_3db_hz,
+                                            frequency_response, phase_crossing_hz, step_info)
+
+JS = 'sensor_msgs/msg/JointState'
+TOPICS = {'/measurement': JS, '/reference': JS}
+START = 1_700_000_000_000_000_000   # log time base (ns); only its order matters
+A = 7.5e-6                          # half of the thesis's 0-15 um stroke (Table 16)
+F = 10.0                            # Hz, Table 16's fastest sine
+LAG = 0.05                          # rad: the output lags the reference
+RATE = 10000.0                      # Hz, control rate
+CYCLES = 5                          # Section 4.3: 5 cycles
+
+
+def ts():
+    return get_typestore(Stores.ROS2_KILTED)
+
+
+def sine_run(order='reference first', lag=LAG, cycles=CYCLES, duplicates=False):
+    """(messages, t_ns, r, y): a sine reference and an output lagging it by ``lag``.
+
+    ``order`` changes only how the topics interleave in the bag ('reference first',
+    'reference late': written 7 steps after its measurement); ``duplicates`` sends every
+    reference twice, as the reference_generator's re-send path does for half of them.
+    """
+    dt_ns = int(round(1e9 / RATE))
+    n = int(round(cycles / F * RATE)) + 1
+    t_ns = np.arange(n, dtype=np.int64) * dt_ns
+    th = 2.0 * math.pi * F * t_ns * 1e-9
+    r = A * (1.0 - np.cos(th))
+    y = A * (1.0 - np.cos(th - lag))
+    refs = [encode_joint_state(int(t), ('reference',), (float(v),)) for t, v in zip(t_ns, r)]
+    meas = [encode_joint_state(int(t), ('strain_gauge', 'laser'), (float(v), float(v)),
+                               (1.0, 1.0)) for t, v in zip(t_ns, y)]
+    msgs = []
+    delay = 7 if order == 'reference late' else 0
+    for k in range(n + delay):
+        if k < n and delay == 0:
+            msgs.append(('/reference', refs[k]))
+            if duplicates:
+                msgs.append(('/reference', refs[k]))
+        if k < n:
+            msgs.append(('/measurement', meas[k]))
+        if delay and k >= delay:
+            msgs.append(('/reference', refs[k - delay]))
+            if duplicates:
+                msgs.append(('/reference', refs[k - delay]))
+    return [(topic, START + i, raw) for i, (topic, raw) in enumerate(msgs)], t_ns, r, y
+
+
+SINE_INFO = {'analysis': {'kind': 'sine', 'period_s': 1.0 / F, 'input_signal': 'reference',
+                          'output_signal': 'laser', 'sample_rate_hz': 1000.0}}
+
+
+def grid(t_ns, *arrays, step=10):
+    """The samples the 1 kHz analysis grid keeps (every 10th 10 kHz step)."""
+    return [a[::step] for a in (t_ns * 1e-9,) + arrays]
+
+
+# ------------------------------------------------------------------------- fast decoder
+
+@pytest.mark.parametrize('frame_id', ['', 'a', 'abc', 'abcd', 'abcde'])
+def test_joint_state_codec_is_byte_exact_with_rosbags(frame_id):
+    store = ts()
+    msg_cls = store.types[JS]
+    header = store.types['std_msgs/msg/Header']
+    stamp = store.types['builtin_interfaces/msg/Time']
+    for names in ([], ['reference'], ['strain_gauge', 'laser'], ['a', 'bcdefg', 'hi']):
+        for position in ([], [1.5e-6 * (i + 1) for i in range(len(names))]):
+            for velocity in ([], [2.0]):
+                effort = [-3.25 * i for i in range(len(names))]
+                m = msg_cls(header=header(stamp=stamp(sec=12, nanosec=345), frame_id=frame_id),
+                            name=names, position=np.array(position, dtype=float),
+                            velocity=np.array(velocity, dtype=float),
+                            effort=np.array(effort, dtype=float))
+                raw = bytes(store.serialize_cdr(m, JS))
+                assert encode_joint_state(12_000_000_345, names, position, effort, velocity,
+                                          frame_id) == raw
+                assert decode_joint_state(raw) == (12_000_000_345, names, tuple(position),
+                                                   tuple(effort))
+
+
+# ------------------------------------------------------------------------------ cycles
+
+def _analyze(path, overrides=None):
+    with open_bag(path) as bag:
+        return analysis.analyze(bag, overrides)[0]
+
+
+def test_sine_report_is_the_ellipse_and_the_core_metrics(tmp_path):
+    msgs, t_ns, r, y = sine_run()
+    write_bag(tmp_path / 'b', TOPICS, msgs, SINE_INFO)
+    rep = _analyze(tmp_path / 'b')
+    # Exactly what core.metrics computes on the 1 kHz grid samples (same code, same data).
+    t, x, yy = grid(t_ns, r, y)
+    expect = analyze_cycles(t, x, yy, 1.0 / F, ref=x)
+    assert len(expect) == CYCLES
+    assert rep['hysteresis_percent']['per_cycle'] == [c.hysteresis_percent for c in expect]
+    assert rep['peak_to_peak_m']['per_cycle'] == [c.peak_to_peak for c in expect]
+    assert rep['rms_tracking_error_m']['per_cycle'] == [c.rms_tracking_error for c in expect]
+    # The ellipse x = A(1 - cos th), y = A(1 - cos(th - lag)): branch gap 2A sin(lag) on
+    # a 2A range, so 100 sin(lag) % both ways (metrics: clean loops within ~0.1 %).
+    for key in ('hysteresis_percent', 'hysteresis_input_axis_percent'):
+        for h in rep[key]['per_cycle']:
+            assert h == pytest.approx(100.0 * math.sin(LAG), rel=2e-3)
+        # Section 4.3: the first and the last cycle are left out of the mean.
+        assert rep[key]['mean'] == pytest.approx(np.mean(rep[key]['per_cycle'][1:-1]),
+                                                 rel=1e-12)
+    # y - r = -2A sin(lag/2) sin(th - lag/2): amplitude 2A sin(lag/2), rms of 100
+    # equally spaced samples over a whole period exactly that / sqrt(2).
+    amp = 2.0 * A * math.sin(LAG / 2.0)
+    assert rep['max_tracking_error_m']['max'] == pytest.approx(amp, rel=1e-3)
+    for v in rep['rms_tracking_error_m']['per_cycle']:
+        assert v == pytest.approx(amp / math.sqrt(2.0), rel=1e-9)
+    assert rep['peak_to_peak_m']['max'] == pytest.approx(2.0 * A, rel=1e-3)
+    spec = {row['name'].split()[0]: row for row in rep['spec']}
+    # 5.0 % hysteresis fails Table 5's 3 %; 15 um peak to peak is within +-15 um.
+    assert spec['hysteresis_percent']['passed'] is False
+    assert spec['hysteresis_percent']['margin'] == pytest.approx(
+        thesis.SPEC_HYSTERESIS_PERCENT - rep['hysteresis_percent']['mean'])
+    assert spec['peak_to_peak_m']['passed'] is True
+    assert rep['rise_time_s'] is None and rep['bandwidth_3db_hz'] is None
+
+
+def test_pairing_ignores_topic_interleaving_and_resent_references(tmp_path):
+    base, *_ = sine_run()
+    late, *_ = sine_run(order='reference late', duplicates=True)
+    write_bag(tmp_path / 'a', TOPICS, base, SINE_INFO)
+    write_bag(tmp_path / 'b', TOPICS, late, SINE_INFO)
+    ra, rb = _analyze(tmp_path / 'a'), _analyze(tmp_path / 'b')
+    for key in ('hysteresis_percent', 'max_tracking_error_m', 'rms_tracking_error_m',
+                'peak_to_peak_m'):
+        assert rb[key]['per_cycle'] == ra[key]['per_cycle']
+    # 1 kHz grid: every 10th step; 5 cycles at 10 Hz = 0.5 s -> 501 grid stamps.
+    assert ra['samples'] == rb['samples'] == 501
+    assert rb['bag']['duplicate_stamps'] > 0
+
+
+def test_time_origin_and_input_guard_as_online(tmp_path):
+    msgs, t_ns, r, y = sine_run()
+    full = _analyze(_write(tmp_path / 'full', msgs))
+    # A recording that began in cycle 1: in simulated time (the analyzer's use_sim_time)
+    # t counts from 0, not from the first sample recorded, so cycles keep their index.
+    late = [m for m in msgs if decode_joint_state(m[2])[0] >= 100_000_000]
+    info = {'analysis': dict(SINE_INFO['analysis'], sim_time=True)}
+    rep = _analyze(_write(tmp_path / 'late', late, info))
+    assert [c['index'] for c in rep['cycles']] == [1, 2, 3, 4]
+    assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle'][1:]
+    # A laser reading beyond the analyzer's 1 mm guard is refused, as online.
+    bad_ns = 205_000_000
+    bad = encode_joint_state(bad_ns, ('strain_gauge', 'laser'), (2e-3, 2e-3), (1.0, 1.0))
+    guarded = [(tp, log, bad if tp == '/measurement' and decode_joint_state(raw)[0] == bad_ns
+                else raw) for tp, log, raw in msgs]
+    rep = _analyze(_write(tmp_path / 'guard', guarded))
+    assert rep['bag']['refused'] == 1
+    t, x, yy = grid(t_ns, r, y)
+    keep = np.abs(t - 0.205) > 1e-9
+    expect = analyze_cycles(t[keep], x[keep], yy[keep], 1.0 / F, ref=x[keep])
+    assert rep['hysteresis_percent']['per_cycle'] == [c.hysteresis_percent for c in expect]
+    assert rep['rms_tracking_error_m']['per_cycle'] == [c.rms_tracking_error for c in expect]
+    # 100 samples per cycle at 1 kHz and 10 Hz, one fewer in cycle 2.
+    assert [c['samples'] for c in rep['cycles']] == [100, 100, 99, 100, 100]
+
+
+def _write(path, msgs, info=SINE_INFO):
+    return write_bag(path, TOPICS, msgs, info)
+
+
+def test_close_last_cycle_analyses_a_cycle_no_later_sample_closed(tmp_path):
+    msgs, t_ns, r, y = sine_run()
+    # Drop the final sample (t = 0.5 s), the one that closes cycle 4 online.
+    msgs = [m for m in msgs if decode_joint_state(m[2])[0] != t_ns[-1]]
+    write_bag(tmp_path / 'b', TOPICS, msgs, SINE_INFO)
+    assert len(_analyze(tmp_path / 'b')['hysteresis_percent']['per_cycle']) == CYCLES - 1
+    rep = _analyze(tmp_path / 'b', {'close_last_cycle': True})
+    assert len(rep['hysteresis_percent']['per_cycle']) == CYCLES
+
+
+def test_drive_input_pairs_with_the_drive_topic(tmp_path):
+    msgs, t_ns, r, y = sine_run()
+    volts = 100.0 * r / (2.0 * A)   # a 0-100 V drive in phase with the reference
+    drive = [('/drive', encode_joint_state(int(t), ('drive',), (), (float(v),)))
+             for t, v in zip(t_ns, volts)]
+    merged = []
+    for topic, _, raw in msgs:
+        merged.append((topic, raw))
+        if topic == '/measurement':
+            merged.append(drive.pop(0))
+    merged = [(topic, START + i, raw) for i, (topic, raw) in enumerate(merged)]
+    info = json.loads(json.dumps(SINE_INFO))
+    info['analysis']['input_signal'] = 'drive'
+    write_bag(tmp_path / 'b', dict(TOPICS, **{'/drive': JS}), merged, info)
+    rep = _analyze(tmp_path / 'b')
+    t, x, yy, rr = grid(t_ns, volts, y, r)
+    expect = analyze_cycles(t, x, yy, 1.0 / F, ref=rr)
+    assert rep['hysteresis_percent']['per_cycle'] == [c.hysteresis_percent for c in expect]
+    assert rep['max_tracking_error_m']['per_cycle'] == [c.max_tracking_error for c in expect]
+
+
+# ------------------------------------------------------------------------ step, chirp
+
+def test_step_report_of_a_first_order_response(tmp_path):
+    tau, t_step, height = 0.4e-3, 2e-3, 15e-6
+    n = int(0.02 * RATE) + 1
+    t_ns = np.arange(n) * int(1e9 / RATE)
+    t = t_ns * 1e-9     # the analysis's time: stamp - first stamp, in s
+    ref = np.where(t >= t_step, height, 0.0)
+    y = np.where(t >= t_step, height * (1.0 - np.exp(-(t - t_step) / tau)), 0.0)
+    msgs = []
+    for k in range(n):
+        msgs.append(('/reference', START + 2 * k,
+                     encode_joint_state(int(t_ns[k]), ('reference',), (ref[k],))))
+        msgs.append(('/measurement', START + 2 * k + 1,
+                     encode_joint_state(int(t_ns[k]), ('strain_gauge', 'laser'),
+                                        (y[k], y[k]), (0.0, 0.0))))
+    info = {'analysis': {'kind': 'step', 't_step_s': t_step, 'sample_rate_hz': 0.0,
+                         'output_signal': 'strain_gauge'}}
+    write_bag(tmp_path / 'b', TOPICS, msgs, info)
+    rep = _analyze(tmp_path / 'b')
+    assert rep['rise_time_s'] == step_info(t, y, t_step, band=0.01)['rise_time_s']
+    # First order: 10-90 % in tau ln 9, into the 1 % band after tau ln 100; interpolation
+    # between 0.1 ms samples of the exponential costs well under 1 %.
+    assert rep['rise_time_s'] == pytest.approx(tau * math.log(9.0), rel=1e-2)
+    assert rep['settling_time_s'] == pytest.approx(tau * math.log(100.0), rel=1e-2)
+    # A monotonic rise: nothing over the final value (up to rounding), nothing below start.
+    assert rep['overshoot_percent'] == pytest.approx(0.0, abs=1e-9)
+    assert rep['undershoot_percent'] == pytest.approx(0.0, abs=1e-9)
+    # 0.88 ms < 2 ms and 1.84 ms < 5 ms (Table 7).
+    assert all(row['passed'] for row in rep['spec'])
+    assert rep['hysteresis_percent']['mean'] is None
+
+
+def test_chirp_report_of_a_second_order_system(tmp_path):
+    fs, duration, fn, zeta = 5000.0, 8.0, 200.0, 1.0 / math.sqrt(2.0)
+    t = np.arange(int(duration * fs) + 1) / fs
+    u = 1e-6 * signal.chirp(t, 1.0, duration, 400.0)
+    wn = 2.0 * math.pi * fn
+    _, y, _ = signal.lsim(signal.lti([wn * wn], [1.0, 2.0 * zeta * wn, wn * wn]), u, t)
+    msgs = []
+    for k in range(t.size):
+        t_ns = int(round(t[k] * 1e9))
+        msgs.append(('/reference', START + 2 * k,
+                     encode_joint_state(t_ns, ('reference',), (u[k],))))
+        msgs.append(('/measurement', START + 2 * k + 1,
+                     encode_joint_state(t_ns, ('strain_gauge', 'laser'), (y[k], y[k]),
+                                        (0.0, 0.0))))
+    info = {'analysis': {'kind': 'chirp', 'sample_rate_hz': 0.0}}
+    write_bag(tmp_path / 'b', TOPICS, msgs, info)
+    rep = _analyze(tmp_path / 'b')
+    f, h, coh = frequency_response(u, y, fs)
+    assert rep['bandwidth_3db_hz'] == bandwidth_3db_hz(f, h, coherence=coh)
+    assert rep['phase_90_hz'] == phase_crossing_hz(f, h, -90.0, coherence=coh)
+    # zeta = 1/sqrt(2): |H|^2 = 1/(1 + (f/fn)^4), -3 dB at 0.9988 fn = 199.8 Hz; the
+    # phase passes -90 deg at fn. The H1 estimate from one chirp: a few % on the former.
+    assert rep['phase_90_hz'] == pytest.approx(fn, rel=1e-2)
+    assert rep['bandwidth_3db_hz'] == pytest.approx(0.9988 * fn, rel=5e-2)
+    # No resonant peak at this damping; Table 5's > 500 Hz then fails as not measured.
+    assert rep['resonance_hz'] is None
+    spec = {row['name'].split()[0]: row for row in rep['spec']}
+    assert spec['bandwidth_3db_hz']['passed'] and spec['phase_90_hz']['passed']
+    assert not spec['resonance_hz']['passed']
+
+
+# ----------------------------------------------------------------------------- settings
+
+def test_defaults_mirror_the_online_analyzer_node():
+    from piezo_flapper_ros.nodes import hysteresis_analyzer as node
+    defaults = {p.name: p.default for p in node.SPECS}
+    assert analysis.DEFAULT_INPUT == defaults['input_signal']
+    assert analysis.DEFAULT_OUTPUT == defaults['output_signal']
+    assert analysis.DEFAULT_SAMPLE_RATE_HZ == defaults['sample_rate_hz']
+    assert analysis.ONLINE_FIGURES == node.FIGURES
+    from piezo_flapper_ros.nodes import common
+    assert analysis.MAX_DISPLACEMENT_M == common.MAX_DISPLACEMENT_M
+    assert analysis.MAX_VOLTAGE_V == common.MAX_VOLTAGE_V
+
+
+def test_settings_fall_back_from_run_info_to_snapshot_to_events():
+    snapshot = {'parameters': {
+        '/reference_generator': {'kind': 'triangle', 'frequency_hz': 4.0, 't_step': 0.1},
+        '/hysteresis_analyzer': {'period_s': 0.5, 'input_signal': 'drive',
+                                 'sample_rate_hz': 0.0}}}
+    s = resolve_settings(snapshot)
+    assert (s.kind, s.period_s, s.input_signal, s.output_signal, s.sample_rate_hz) == \
+        ('triangle', 0.5, 'drive', analysis.DEFAULT_OUTPUT, 0.0)
+    assert s.sources['period_s'] == 'run_info.parameters /hysteresis_analyzer'
+    # run_info's analysis settings win over the snapshot, overrides over both.
+    s = resolve_settings(dict(snapshot, analysis={'period_s': 0.25}), overrides={'kind': 'sine'})
+    assert (s.kind, s.period_s) == ('sine', 0.25)
+    # Without an analyzer, the period comes from the reference: 1 / 4 Hz.
+    s = resolve_settings({}, events={'/reference_generator': {'kind': 'sine',
+                                                              'frequency_hz': 4.0}})
+    assert s.period_s == 0.25 and s.sources['kind'] == 'parameter_events /reference_generator'
+    # A ramp's period is both legs (Fig. 59).
+    assert resolve_settings({}, events={'/reference_generator': {
+        'kind': 'ramp', 'leg_s': 10.0}}).period_s == 20.0
+    with pytest.raises(AnalysisError, match='--kind'):
+        resolve_settings({})
+    with pytest.raises(AnalysisError, match='period'):
+        resolve_settings({}, overrides={'kind': 'sine'})
+
+
+PE = 'rcl_interfaces/msg/ParameterEvent'
+
+
+def value(cls, kind, **field):
+    """An rcl_interfaces/ParameterValue of ParameterType ``kind`` (4 string, 3 double)."""
+    empty = np.array([], dtype=float)
+    kw = dict(type=kind, bool_value=False, integer_value=0, double_value=0.0, string_value='',
+              byte_array_value=np.array([], dtype=np.uint8),
+              bool_array_value=np.array([], dtype=bool),
+              integer_array_value=np.array([], dtype=np.int64), double_array_value=empty,
+              string_array_value=[])
+    kw.update(field)
+    return cls(**kw)
+
+
+def test_kind_from_parameter_events_when_the_bag_has_no_run_info(tmp_path):
+    store = ts()
+    pe = store.types[PE]
+    par = store.types['rcl_interfaces/msg/Parameter']
+    val = store.types['rcl_interfaces/msg/ParameterValue']
+    stamp = store.types['builtin_interfaces/msg/Time'](sec=0, nanosec=0)
+    decl = pe(stamp=stamp, node='/reference_generator', new_parameters=[
+        par(name='kind', value=value(val, 4, string_value='sine')),
+        par(name='frequency_hz', value=value(val, 3, double_value=F))],
+        changed_parameters=[], deleted_parameters=[])
+    change = pe(stamp=stamp, node='/reference_generator', new_parameters=[],
+                changed_parameters=[par(name='frequency_hz',
+                                    value=value(val, 3, double_value=20.0))],
+                deleted_parameters=[])
+    msgs, *_ = sine_run()
+    ev = [('/parameter_events', START - 2, bytes(store.serialize_cdr(decl, PE))),
+          ('/parameter_events', START - 1, bytes(store.serialize_cdr(change, PE)))]
+    write_bag(tmp_path / 'b', dict(TOPICS, **{'/parameter_events': PE}),
+              ev + msgs)
+    rep = _analyze(tmp_path / 'b')
+    assert rep['settings']['kind'] == 'sine'
+    assert rep['settings']['period_s'] == pytest.approx(1.0 / F)   # the declared 10 Hz
+    assert rep['parameter_changes'] == [{'log_time_ns': START - 1, 'node': '/reference_generator',
+                                         'name': 'frequency_hz', 'value': 20.0}]
+    assert len(rep['hysteresis_percent']['per_cycle']) == CYCLES
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+REPORT_KEYS = {'hysteresis_percent', 'max_tracking_error_m', 'rms_tracking_error_m',
+               'peak_to_peak_m', 'rise_time_s', 'settling_time_s', 'overshoot_percent',
+               'undershoot_percent', 'bandwidth_3db_hz', 'phase_90_hz', 'resonance_hz',
+               'spec', 'run_info'}
+
+
+def test_cli_writes_report_and_plots(tmp_path, capsys):
+    msgs, *_ = sine_run()
+    write_bag(tmp_path / 'b', TOPICS, msgs, dict(SINE_INFO, scenario={'name': 'table16_10hz'}))
+    assert cli.main([str(tmp_path / 'b'), '--out', str(tmp_path / 'r')]) == 0
+    rep = json.loads((tmp_path / 'r' / 'report.json').read_text())
+    assert REPORT_KEYS <= set(rep)
+    assert rep['run_info']['scenario'] == {'name': 'table16_10hz'}
+    assert set(rep['hysteresis_percent']) >= {'mean', 'per_cycle'}
+    for row in rep['spec']:
+        assert set(row) == {'name', 'limit', 'measured', 'passed', 'margin'}
+    assert sorted(rep['plots']) == ['loops.png', 'time.png']
+    for name in rep['plots']:
+        assert (tmp_path / 'r' / name).read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    assert '| hysteresis |' in (tmp_path / 'r' / 'report.md').read_text()
+    assert 'sine run' in capsys.readouterr().out
+
+
+def _bad_bags(tmp_path):
+    store = ts()
+    bags = {}
+    bags['missing path'] = tmp_path / 'nowhere'
+    (tmp_path / 'empty').mkdir()
+    bags['empty directory'] = tmp_path / 'empty'
+    (tmp_path / 'text.txt').write_text('not a bag\n')
+    bags['text file'] = tmp_path / 'text.txt'
+    (tmp_path / 'junk').mkdir()
+    (tmp_path / 'junk' / 'junk.mcap').write_bytes(b'\x00' * 100)
+    bags['garbage mcap'] = tmp_path / 'junk'
+    msgs, *_ = sine_run(cycles=1)
+    write_bag(tmp_path / 'noref', {'/measurement': JS},
+              [m for m in msgs if m[0] == '/measurement'], SINE_INFO)
+    bags['missing reference topic'] = tmp_path / 'noref'
+    write_bag(tmp_path / 'nomeas', {'/reference': JS},
+              [m for m in msgs if m[0] == '/reference'], SINE_INFO)
+    bags['missing measurement topic'] = tmp_path / 'nomeas'
+    f64 = store.types['std_msgs/msg/Float64']
+    write_bag(tmp_path / 'wrongtype', {'/measurement': 'std_msgs/msg/Float64'},
+              [('/measurement', START, bytes(store.serialize_cdr(f64(data=1.0),
+                                                                 'std_msgs/msg/Float64')))],
+              SINE_INFO)
+    bags['measurement of another type'] = tmp_path / 'wrongtype'
+    write_bag(tmp_path / 'trunc', TOPICS, msgs, SINE_INFO)
+    mcap = tmp_path / 'trunc' / 'trunc.mcap'
+    mcap.write_bytes(mcap.read_bytes()[:-200])
+    bags['truncated closed bag'] = tmp_path / 'trunc'
+    return bags
+
+
+EXPECTED_WORDS = {'missing path': 'no such file', 'empty directory': 'not a rosbag2 bag',
+                  'text file': 'not a rosbag2 bag', 'garbage mcap': 'not an MCAP file',
+                  'missing reference topic': '/reference',
+                  'missing measurement topic': 'no measurement topic',
+                  'measurement of another type': 'std_msgs/msg/Float64',
+                  'truncated closed bag': 'not a readable bag'}
+
+
+def test_bad_bags_exit_2_with_one_line(tmp_path, capsys):
+    for case, path in _bad_bags(tmp_path).items():
+        code = cli.main([str(path), '--out', str(tmp_path / 'out'), '--no-plots'])
+        err = capsys.readouterr().err
+        assert code == 2, case
+        assert err.count('\n') == 1 and err.startswith('analyze: '), (case, err)
+        assert EXPECTED_WORDS[case] in err, (case, err)
+
+
+def test_bad_bag_as_a_process_prints_no_traceback(tmp_path):
+    bags = _bad_bags(tmp_path)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    p = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.analyze',
+                        str(bags['truncated closed bag'])], capture_output=True, text=True,
+                       timeout=120, env=dict(os.environ, PYTHONPATH=root), check=False)
+    assert p.returncode == 2
+    assert p.stderr.count('\n') == 1 and 'Traceback' not in p.stderr
+    assert p.stdout == ''
+
+
+def test_analysis_of_a_bag_whose_recorder_was_killed(tmp_path):
+    msgs, *_ = sine_run()
+    write_bag(tmp_path / 'full', TOPICS, msgs, SINE_INFO)
+    write_bag(tmp_path / 'b', TOPICS, msgs, SINE_INFO, chunk_bytes=4096)
+    (tmp_path / 'b' / 'metadata.yaml').unlink()
+    mcap = tmp_path / 'b' / 'b.mcap'
+    mcap.write_bytes(mcap.read_bytes()[:mcap.stat().st_size * 6 // 10])
+    assert cli.main([str(tmp_path / 'b'), '--out', str(tmp_path / 'r'), '--no-plots']) == 0
+    rep = json.loads((tmp_path / 'r' / 'report.json').read_text())
+    full = _analyze(tmp_path / 'full')
+    assert rep['bag']['complete'] is False
+    # 60 % of the file: the first cycles, figure for figure as in the whole bag.
+    per = rep['hysteresis_percent']['per_cycle']
+    assert 1 <= len(per) < CYCLES
+    assert per == full['hysteresis_percent']['per_cycle'][:len(per)]
