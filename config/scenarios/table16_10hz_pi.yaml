@@ -1,12 +1,14 @@
 # Table 16 test 5, Fig. 65
 # Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI alone, voltage amplifier. The
 # thesis measured 7.0 % hysteresis (inner cycles averaged, Section 4.3); ours must be at or below
-# it.
+# it. PI alone at 10 Hz is not held to Table 5's 3 %: the thesis measured 7 % there itself, the
+# loop's phase lag at 10 Hz, which is what the compensator removes.
 name: table16_10hz_pi
 reproduces: Table 16 test 5, Fig. 65
-description: Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI alone, voltage amplifier.
+description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI alone, voltage amplifier.
   The thesis measured 7.0 % hysteresis (inner cycles averaged, Section 4.3); ours must be at or below
-  it.
+  it. PI alone at 10 Hz is not held to Table 5''s 3 %: the thesis measured 7 % there itself, the
+  loop''s phase lag at 10 Hz, which is what the compensator removes.'
 thesis:
   hysteresis_percent: 7.0
 control_rate_hz: 10000.0
@@ -27,6 +29,3 @@ checks:
 - metric: hysteresis_percent
   max: 7.0
   source: Table 16 test 5
-- metric: hysteresis_percent
-  max: 3.0
-  source: Table 5

@@ -1,0 +1,99 @@
+"""The campaign end to end: scenarios run over the real graph, recorded, analysed, compared.
+
+A short subset runs in both process modes; the reports must pass the same thesis and
+spec tolerances and, since lockstep runs do not depend on load, agree to the bit.
+"""
+
+import json
+import os
+
+import pytest
+
+from piezo_flapper_ros import campaign, experiment, scenario as scn
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCENARIOS = os.path.join(ROOT, 'config', 'scenarios')
+# Two kinds of test: a Table 16 closed-loop point (PI + compensator at 10 Hz, thesis 2 %)
+# and the Section 4.4 step against Table 7.
+SUBSET = ['table16_10hz_pi_comp', 'section44_step']
+
+
+@pytest.fixture(scope='module')
+def campaigns(tmp_path_factory):
+    out = {}
+    for processes in (False, True):
+        d = tmp_path_factory.mktemp('processes' if processes else 'composed')
+        args = ['--out', str(d), '--only', *SUBSET] + (['--processes'] if processes else [])
+        out[processes] = (campaign.main(args), d)
+    return out
+
+
+def _summary(d):
+    with open(os.path.join(d, 'campaign.json')) as f:
+        return json.load(f)
+
+
+def test_subset_passes_in_both_modes(campaigns):
+    for processes, (code, d) in campaigns.items():
+        assert code == 0, f'campaign failed (processes={processes})'
+        s = _summary(d)
+        assert s['passed'] and len(s['runs']) == len(SUBSET)
+        runs = {r['scenario']: r for r in s['runs']}
+        # Table 16 test 6: at or below the thesis's 2 %.
+        hys = runs['table16_10hz_pi_comp']['figures'][0]
+        assert hys['metric'] == 'hysteresis_percent' and hys['ours'] <= 2.0
+        # Table 7 on the step: every check passed (rise < 2 ms, settling < 5 ms, ...).
+        step = {c['metric']: c for c in runs['section44_step']['checks']}
+        assert step['rise_time_s']['measured'] < 2e-3
+        assert step['settling_time_s']['measured'] < 5e-3
+        assert os.path.isfile(os.path.join(d, 'campaign.md'))
+        assert os.path.isdir(os.path.join(d, 'table16_10hz_pi_comp', 'bag'))
+        assert os.path.isfile(os.path.join(d, 'table16_10hz_pi_comp', 'loops.png'))
+
+
+def test_both_modes_give_the_same_figures(campaigns):
+    a = {r['scenario']: r for r in _summary(campaigns[False][1])['runs']}
+    b = {r['scenario']: r for r in _summary(campaigns[True][1])['runs']}
+    for name in SUBSET:
+        assert [c['measured'] for c in a[name]['checks']] == \
+            [c['measured'] for c in b[name]['checks']]
+
+
+def test_every_scenario_file_is_valid_and_says_what_it_reproduces():
+    names = set()
+    for path in sorted(os.listdir(SCENARIOS)):
+        sc = scn.load(os.path.join(SCENARIOS, path))
+        assert sc.reproduces and sc.description and sc.thesis, path
+        assert sc.name == path[:-len('.yaml')]
+        experiment.prepare(sc)       # the reference builds, durations are known
+        names.add(sc.name)
+    # The campaign of chapter 4: Table 15, Fig. 60/61, Table 16, Table 17, Section 4.4.
+    for prefix in ('table15_', 'fig60_', 'fig61_', 'table16_', 'table17_', 'section44_step',
+                   'section44_chirp'):
+        assert any(n.startswith(prefix) for n in names), prefix
+
+
+@pytest.mark.parametrize('text, expected', [
+    ('name: x\n', "missing key 'reproduces'"),
+    ('bogus: 1\n', "unknown key 'bogus'"),
+    ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: fast\nnodes: {}\n'
+     'analysis: {kind: cycles}\n', 'control_rate_hz: expected float'),
+    ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\n'
+     'nodes: {pi_controller: {kq: 1.0}}\nanalysis: {kind: cycles}\n',
+     "nodes.pi_controller: unknown parameter 'kq'"),
+    ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\n'
+     'nodes: {pi_controller: {kp: fast}}\nanalysis: {kind: cycles}\n',
+     'nodes.pi_controller.kp: expected float'),
+    ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\n'
+     'nodes: {plant_simulator: {amplifier_mode: magic}}\nanalysis: {kind: cycles}\n',
+     'expected one of voltage, charge'),
+    ('[1, 2', 'not valid YAML'),
+])
+def test_bad_scenario_files_fail_before_anything_starts(tmp_path, capsys, text, expected):
+    path = tmp_path / 'bad.yaml'
+    path.write_text(text)
+    code = experiment.main([str(path), '--out', str(tmp_path / 'out')])
+    err = capsys.readouterr().err.strip()
+    assert code == experiment.EXIT_BAD_INPUT
+    assert len(err.splitlines()) == 1 and 'bad.yaml' in err and expected in err, err
+    assert not (tmp_path / 'out').exists()
