@@ -15,6 +15,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 
 from . import scenario as scn
@@ -94,23 +95,36 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     client = Client(f'experiment_{os.getpid()}')
     graph = Graph(params, processes=processes, log_dir=run_dir if processes else None)
     recorder = None
+    # The recorder gets a node, context and executor thread of its own: spun by the
+    # runner's loop it would cost one wake-up of that loop per message (half the speed).
+    rec = Client(f'recorder_{os.getpid()}')
+    rec_thread = None
     t_wall = time.monotonic()
     try:
         graph.start()
         collector = Collector(client, '', ('measurement',))
         client.wait_for_graph(graph, timeout=60.0)
         parameters = snapshot_parameters(client, [graph.fq(n) for n in graph.nodes])
-        recorder = BagRecorder(client.node, bag_path,
+        recorder = BagRecorder(rec.node, bag_path,
                                run_info={'scenario': sc.as_dict(), 'analysis': analysis,
                                          'processes': processes},
                                parameters=parameters)
+        rec_thread = threading.Thread(target=_spin_quietly, args=(rec.executor,), daemon=True)
+        rec_thread.start()
+        if not client.spin_until(lambda: all(s.get_publisher_count() > 0
+                                             for s in recorder._subs), 30.0):
+            raise TimeoutError('the recorder did not meet the publishers within 30 s')
         run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress)
         # Let the last messages of the other topics (drive, analysis) reach the bag.
         client.spin_until(lambda: False, 0.5)
     finally:
         graph.stop()
+        if rec_thread is not None:
+            rec.executor.shutdown(timeout_sec=5.0)
+            rec_thread.join(5.0)
         if recorder is not None:
             recorder.close()
+        rec.close()
         client.close()
     wall = time.monotonic() - t_wall
     report = analyze_bag(bag_path, run_dir)
@@ -125,6 +139,13 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     with open(os.path.join(run_dir, 'report.json'), 'w') as f:
         json.dump(report, f, indent=2, sort_keys=True, default=_json_default)
     return report
+
+
+def _spin_quietly(executor):
+    try:
+        executor.spin()
+    except Exception:   # noqa: BLE001 - shutdown races end the thread quietly
+        pass
 
 
 def _json_default(value):

@@ -22,6 +22,11 @@ V_MIN, V_MAX = -20.0, 150.0      # Section 3.6
 # Free-stroke targets reachable from any state inside the bound: y(V_MIN) <= d·V_MIN + h_b
 # = −4.4 um and y(V_MAX) >= d·V_MAX − h_b = 82.7 um (Table 12), so [0, 80] um always is.
 Y_FREE_MAX = 80e-6
+
+
+def _reachable_max(p):
+    # The same bound for any set: d·V_MAX − h_b (Table 15's 1 Hz triangle: 79.3 um).
+    return min(Y_FREE_MAX, p.d * V_MAX - p.h_bound)
 INVERTIBLE = [name for name, p in bw.NAMED_SETS.items() if not p.invertibility_problem()]
 
 
@@ -44,8 +49,9 @@ def _roundtrip(p, refs, gain):
        fractions=st.lists(st.floats(0.0, 1.0), min_size=1, max_size=40),
        gain=st.sampled_from([1.0, GAIN]))
 def test_compensator_then_model_is_the_identity(name, fractions, gain):
-    refs = [gain * f * Y_FREE_MAX for f in fractions]
-    assert _roundtrip(bw.NAMED_SETS[name], refs, gain) <= 1e-12
+    p = bw.NAMED_SETS[name]
+    refs = [gain * f * _reachable_max(p) for f in fractions]
+    assert _roundtrip(p, refs, gain) <= 1e-12
 
 
 def test_identity_on_a_slow_sine_with_minor_loops():
