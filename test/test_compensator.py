@@ -27,6 +27,8 @@ Y_FREE_MAX = 80e-6
 def _reachable_max(p):
     # The same bound for any set: d·V_MAX − h_b (Table 15's 1 Hz triangle: 79.3 um).
     return min(Y_FREE_MAX, p.d * V_MAX - p.h_bound)
+
+
 INVERTIBLE = [name for name, p in bw.NAMED_SETS.items() if not p.invertibility_problem()]
 
 

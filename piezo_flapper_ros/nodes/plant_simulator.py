@@ -235,6 +235,9 @@ class PlantSimulator(Node):
                 return
             self.started = True
             self._last_command_wall = now
+            # Stamps on a fixed grid from the start: the reference generator's lookahead
+            # and the controller's pairing need t_k + 1/rate to be the next stamp.
+            self._t0_ns = self.get_clock().now().nanoseconds
         else:
             prev = self._t_ns()
             if prev in self.pending:
@@ -254,7 +257,7 @@ class PlantSimulator(Node):
             self.plant.step(self.command, self.dt)
             self.k += 1
             self.counts['steps'] += 1
-        self.stamp_ns = self.get_clock().now().nanoseconds
+        self.stamp_ns = self._t0_ns + self.k * self.dt_ns
         self._publish_step()
 
     def _publish_diagnostics(self, t_ns):

@@ -1,0 +1,485 @@
+"""A real-time target emulator: the plant model behind the bridge protocol, over UDP.
+
+It answers the way the thesis's CompactRIO loop would (Section 3.6): a fixed-rate loop
+that, at each tick, applies the AO command answering the previous sample (or holds the
+last one and flags the sample late), steps the plant one period, samples the AI channels
+and sends them to the host. Its own watchdog drives AO to safe_voltage when the host goes
+silent. Faults can be injected on its side, seeded: dropped, duplicated and reordered
+samples and dropped commands. No ROS here:
+
+    python -m piezo_flapper_ros.bridge.target --port 15230 --rate 1000 --drop 0.01
+
+The plant is not stepped before the host first asks for samples (the stack is at rest
+at 0 V, so nothing physical is lost), which makes a seeded run draw the same sensor noise
+from its first sample on as plant_simulator does.
+"""
+
+import argparse
+from dataclasses import dataclass, field
+import json
+import os
+import random
+import select
+import signal
+import socket
+import sys
+import threading
+import time
+
+from . import protocol as P
+from ..core.plant import Plant, PlantParams
+
+
+@dataclass
+class FaultInjection:
+    """Seeded network faults the target adds on its side (probabilities per packet)."""
+
+    drop: float = 0.0            # a sample is not sent
+    duplicate: float = 0.0       # a sample is sent twice
+    reorder: float = 0.0         # a sample is held back and sent after the next one
+    command_drop: float = 0.0    # a received command is thrown away
+    seed: int = 0
+
+    def problems(self):
+        out = []
+        for name in ('drop', 'duplicate', 'reorder', 'command_drop'):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                out.append(f'{name} must be a probability in [0, 1], got {v}')
+        if self.drop + self.duplicate + self.reorder > 1.0:
+            out.append('drop + duplicate + reorder must not exceed 1 (one fault per sample)')
+        return out
+
+
+@dataclass
+class TargetConfig:
+    """Settings of the emulated target (SI units; the scaling is docs/protocol.md's)."""
+
+    host: str = '127.0.0.1'
+    port: int = 15230                 # 0: any free port (see TargetEmulator.port)
+    rate_hz: float = 1000.0
+    safe_voltage: float = 0.0         # V at the piezo, applied when the host goes silent
+    host_timeout_s: float = 0.2       # no packet from the host for this long -> safe
+    heartbeat_period_s: float = 0.05
+    # 1: only a command answering the sample just sent is applied (plant_simulator's rule:
+    # anything later is dropped and the last one held); N: the newest command answering
+    # one of the last N samples is applied, late, rather than dropped.
+    command_window: int = 1
+    scaling: P.Scaling = field(default_factory=P.Scaling)
+    faults: FaultInjection = field(default_factory=FaultInjection)
+    record_ticks: bool = False        # keep per-tick (seq, on time, latency) for analysis
+
+    def problems(self):
+        out = list(self.scaling.problems()) + list(self.faults.problems())
+        if not 1.0 <= self.rate_hz <= 1e5:
+            out.append(f'rate_hz must be in [1, 1e5] Hz, got {self.rate_hz}')
+        if not 0 <= self.port <= 65535:
+            out.append(f'port must be in [0, 65535], got {self.port}')
+        if not 1 <= self.command_window <= 1000:
+            out.append(f'command_window must be in [1, 1000] samples, got {self.command_window}')
+        for name in ('host_timeout_s', 'heartbeat_period_s'):
+            if not getattr(self, name) > 0.0:
+                out.append(f'{name} must be > 0')
+        return out
+
+
+class TargetEmulator:
+    """The emulated target: bind on construction, loop in run() until stop() or a deadline."""
+
+    def __init__(self, config=None, plant_params=None):
+        self.config = config or TargetConfig()
+        bad = self.config.problems()
+        if bad:
+            raise ValueError('target configuration: ' + '; '.join(bad))
+        self.plant = Plant(plant_params or PlantParams())
+        self.scaling = self.config.scaling
+        self.period_ns = int(round(1e9 / self.config.rate_hz))
+        self.dt = self.period_ns * 1e-9
+        self.session = random.SystemRandom().getrandbits(32)
+        self.lock = threading.Lock()      # plant parameters and fault settings set live
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind((self.config.host, self.config.port))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self._stop = threading.Event()
+        # Separate streams: how many commands arrive must not move the sample faults.
+        seed = self.config.faults.seed
+        self._rng = random.Random(f'{seed}/samples')
+        self._cmd_rng = random.Random(f'{seed}/commands')
+        self._reset_state()
+
+    def _reset_state(self):
+        self.counts = {name: 0 for name in P.TARGET_COUNTERS}
+        self.commands = P.SequenceTracker()
+        self.host = None
+        self.last_host_ns = None
+        self.host_state = P.STATE_IDLE
+        self.streaming = False
+        self.safe = False
+        self.stepping = False            # the plant is frozen until the first stream
+        self.seq = 0                     # index of the next tick's sample
+        self.ao = self.scaling.ao_from_piezo(0.0)
+        self.applied_answers = P.NO_SEQ
+        self.pending = {}                # answers -> (ao, received ns)
+        self.sent_ns = {}                # sample seq -> send time, for latencies
+        self.held = None                 # (seq, datagram) held back for reordering
+        self.last_sent_seq = None
+        self.stream_start = False
+        self.hb_seq = 0
+        # (seq, t_ns, on time, answers of the AO in force, AO volts) when record_ticks
+        self.ticks = []
+        self.command_latencies = []      # ns from a sample to its command, when record_ticks
+
+    # -- life cycle -------------------------------------------------------------------
+    def stop(self):
+        """Ask run() to return (thread-safe, signal-safe)."""
+        self._stop.set()
+
+    def close(self):
+        self.sock.close()
+
+    def run(self, duration_s=None):
+        """Run the real-time loop until stop() (or duration_s of wall time) and return counts."""
+        now = time.monotonic_ns()
+        end = now + int(duration_s * 1e9) if duration_s else None
+        next_tick = now + self.period_ns
+        next_hb = now
+        skipped = False
+        while not self._stop.is_set():
+            now = time.monotonic_ns()
+            if end is not None and now >= end:
+                break
+            if now >= next_tick:
+                self._tick(now, overrun=skipped)
+                skipped = False
+                next_tick += self.period_ns
+                if next_tick <= now:
+                    # Fell behind (the host OS, not the loop): skip the missed ticks, as an
+                    # rcl timer does, rather than fire them back to back where no command
+                    # could answer them; the emulated time is the tick count.
+                    missed = (now - next_tick) // self.period_ns + 1
+                    next_tick += missed * self.period_ns
+                    self.counts['overruns'] += missed
+                    skipped = True
+                continue
+            if now >= next_hb:
+                self._heartbeat(now)
+                next_hb = now + int(self.config.heartbeat_period_s * 1e9)
+            wait = (min(next_tick, next_hb) - now) * 1e-9
+            try:
+                ready, _, _ = select.select([self.sock], [], [], max(wait, 0.0))
+            except InterruptedError:
+                continue
+            if ready:
+                self._drain()
+        self._flush_held()
+        return dict(self.counts)
+
+    # -- receiving --------------------------------------------------------------------
+    def _drain(self):
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                # ICMP port unreachable from a host that went away: nothing to read.
+                return
+            try:
+                pkt = P.decode(data)
+            except P.ProtocolError:
+                self.counts['bad_packets'] += 1
+                continue
+            now = time.monotonic_ns()
+            if isinstance(pkt, P.Command):
+                self._on_command(pkt, addr, now)
+            elif isinstance(pkt, P.Heartbeat):
+                self._on_host_heartbeat(pkt, addr, now)
+            else:
+                self.counts['bad_packets'] += 1
+
+    def _heard_host(self, addr, now):
+        self.host = addr
+        self.last_host_ns = now
+        if self.safe:
+            self.safe = False
+
+    def _on_host_heartbeat(self, hb, addr, now):
+        self._heard_host(addr, now)
+        self.host_state = hb.state
+        if hb.state == P.STATE_RUN and not self.streaming:
+            self.streaming = True
+            self.stream_start = True
+            self.commands.reset()
+            self.pending.clear()
+            self.applied_answers = P.NO_SEQ
+        elif hb.state != P.STATE_RUN and self.streaming:
+            self._end_stream()
+
+    def _on_command(self, cmd, addr, now):
+        with self.lock:
+            p_drop = self.config.faults.command_drop
+            drop = p_drop > 0.0 and self._cmd_rng.random() < p_drop
+        if drop:
+            self.counts['injected_command_drop'] += 1
+            return
+        self._heard_host(addr, now)
+        self.counts['commands'] += 1
+        verdict = self.commands.accept(cmd.seq)
+        self._copy_command_counts()
+        if verdict in ('duplicate', 'stale') or not cmd.ao:
+            return
+        # A command older than the one in force, or answering a sample that has left the
+        # window by now, can never be applied.
+        if (self.applied_answers != P.NO_SEQ
+                and P.seq_diff(cmd.answers, self.applied_answers) <= 0) \
+                or P.seq_diff(cmd.answers, self.seq - 1) <= -self.config.command_window:
+            self.counts['commands_too_late'] += 1
+            return
+        self.pending[cmd.answers] = (float(cmd.ao[0]), now)
+        if self.config.record_ticks:
+            sent = self.sent_ns.get(cmd.answers)
+            if sent is not None:
+                self.command_latencies.append(now - sent)
+
+    def _copy_command_counts(self):
+        c = self.commands
+        self.counts['commands_lost'] = max(c.lost, 0)
+        self.counts['commands_duplicated'] = c.duplicated
+        self.counts['commands_reordered'] = c.reordered
+
+    # -- the tick ---------------------------------------------------------------------
+    def _tick(self, now, overrun=False):
+        cfg = self.config
+        k = self.seq
+        flags = P.FLAG_OVERRUN if overrun else 0
+        if self.streaming and self.last_host_ns is not None \
+                and now - self.last_host_ns > cfg.host_timeout_s * 1e9:
+            # The target's own watchdog: the host is gone, make the stack safe.
+            self._end_stream()
+            self.safe = True
+            self.counts['safe_events'] += 1
+        latency = 0
+        on_time = False
+        if self.streaming and not self.stream_start:
+            # The newest command that has arrived for one of the last command_window
+            # samples; on time only if it answers the sample just before this tick.
+            window = cfg.command_window
+            ready = [a for a in self.pending if -window < P.seq_diff(a, k - 1) <= 0]
+            if ready:
+                a = max(ready, key=lambda x: P.seq_diff(x, k - 1))
+                ao, rx = self.pending[a]
+                self.ao = ao
+                self.applied_answers = a
+                sent = self.sent_ns.get(a)
+                latency = rx - sent if sent is not None else 0
+                self.pending = {b: c for b, c in self.pending.items()
+                                if P.seq_diff(b, a) > 0}
+            elif self.pending:
+                self.pending = {b: c for b, c in self.pending.items()
+                                if P.seq_diff(b, k - 1) > -window}
+            on_time = bool(ready) and a == ((k - 1) & 0xFFFFFFFF)
+            if on_time:
+                self.counts['on_time'] += 1
+            else:
+                self.counts['late'] += 1
+                flags |= P.FLAG_LATE
+        elif self.safe or (not self.streaming and self.stepping):
+            self.ao = self.scaling.ao_from_piezo(cfg.safe_voltage)
+        if self.safe:
+            flags |= P.FLAG_TARGET_SAFE
+        first = self.stream_start and not self.stepping
+        if self.stream_start:
+            flags |= P.FLAG_STREAM_START
+            self.stream_start = False
+            self.stepping = True
+        if self.stepping and not first:
+            with self.lock:
+                self.plant.step(self.scaling.piezo_from_ao(self.ao), self.dt)
+        self.counts['ticks'] += 1
+        if self.streaming:
+            o = self.plant.output
+            sample = P.Sample(seq=k, t_ns=now, ai=self.scaling.ai_from_signals(
+                o.laser, o.strain_gauge, o.v_piezo), ao=(self.ao,),
+                applied_answers=self.applied_answers, latency_ns=latency,
+                session=self.session, flags=flags)
+            self._send_sample(sample, now)
+            if cfg.record_ticks:
+                self.ticks.append((k, now, int(on_time), self.applied_answers, self.ao))
+        self.seq = (k + 1) & 0xFFFFFFFF
+
+    def _end_stream(self):
+        self._flush_held()
+        self.streaming = False
+        self.pending.clear()
+        self.ao = self.scaling.ao_from_piezo(self.config.safe_voltage)
+
+    # -- sending ----------------------------------------------------------------------
+    def _sendto(self, data):
+        if self.host is None:
+            return
+        try:
+            self.sock.sendto(data, self.host)
+        except OSError:
+            pass    # a host that went away; its watchdog counts for us
+
+    def _send_sample(self, sample, now):
+        self.counts['streamed'] += 1
+        self.sent_ns[sample.seq] = now
+        if len(self.sent_ns) > 256:
+            floor = sample.seq - 128
+            self.sent_ns = {s: t for s, t in self.sent_ns.items() if s > floor}
+        data = P.encode(sample)
+        with self.lock:
+            f = self.config.faults
+            r = self._rng.random() if (f.drop or f.duplicate or f.reorder) else 1.0
+            drop, dup, reorder = f.drop, f.drop + f.duplicate, f.drop + f.duplicate + f.reorder
+        if r < drop:
+            self.counts['injected_drop'] += 1
+            return          # a held sample waits for the next one that is sent
+        if r < reorder and r >= dup and self.held is None:
+            self.counts['injected_reorder'] += 1
+            self.held = (sample.seq, data)
+            return
+        self._sendto(data)
+        if r < dup:
+            self.counts['injected_duplicate'] += 1
+            self._sendto(data)
+        self.last_sent_seq = sample.seq
+        self._flush_held()
+
+    def _flush_held(self):
+        if self.held is None:
+            return
+        seq, data = self.held
+        self.held = None
+        if self.last_sent_seq is None or P.seq_diff(self.last_sent_seq, seq) < 0:
+            # Nothing newer went out before it (end of a stream): it arrives in order.
+            self.counts['injected_reorder'] -= 1
+        self._sendto(data)
+        self.last_sent_seq = seq if self.last_sent_seq is None else self.last_sent_seq
+
+    def _heartbeat(self, now):
+        state = P.STATE_SAFE if self.safe else (P.STATE_RUN if self.streaming else P.STATE_IDLE)
+        hb = P.Heartbeat(seq=self.hb_seq, t_ns=now, state=state, rate_hz=self.config.rate_hz,
+                         counters=tuple(self.counts[n] for n in P.TARGET_COUNTERS),
+                         session=self.session, flags=P.FLAG_TARGET_SAFE if self.safe else 0)
+        self.hb_seq += 1
+        self._sendto(P.encode(hb))
+
+    # -- live settings ----------------------------------------------------------------
+    def set_plant_params(self, params):
+        """Change the plant model live (keeps its state)."""
+        with self.lock:
+            self.plant.set_params(params)
+
+    def set_faults(self, faults):
+        """Change the injected fault rates live (the RNG stream continues)."""
+        bad = faults.problems()
+        if bad:
+            raise ValueError('; '.join(bad))
+        with self.lock:
+            self.config.faults = faults
+
+
+def set_realtime_priority(priority):
+    """Put every thread of this process under SCHED_FIFO at `priority` (Linux).
+
+    Returns '' on success, else the reason (not permitted, not Linux): the caller runs on
+    under the normal scheduler and says so. A thread created later inherits it.
+    """
+    if priority <= 0:
+        return ''
+    try:
+        param = os.sched_param(int(priority))
+        for tid in os.listdir('/proc/self/task'):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
+    except (AttributeError, OSError) as e:
+        return f'SCHED_FIFO {priority} refused: {getattr(e, "strerror", None) or e}'
+    return ''
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog='target_emulator',
+        description='Emulated real-time target (plant model) speaking the bridge protocol '
+                    'over UDP (docs/protocol.md).')
+    p.add_argument('--host', default='127.0.0.1', help='address to bind (default 127.0.0.1)')
+    p.add_argument('--port', type=int, default=15230, help='UDP port (0: any free port)')
+    p.add_argument('--rate', type=float, default=1000.0, help='loop rate in Hz (default 1000)')
+    p.add_argument('--safe-voltage', type=float, default=0.0,
+                   help='piezo volts applied when the host goes silent')
+    p.add_argument('--host-timeout', type=float, default=0.2,
+                   help='seconds without a host packet before going safe')
+    p.add_argument('--command-window', type=int, default=1,
+                   help='apply the newest command answering one of the last N samples '
+                        '(default 1: only the previous sample; later ones are dropped)')
+    p.add_argument('--seed', type=int, default=0, help='sensor-noise seed of the plant')
+    p.add_argument('--drop', type=float, default=0.0, help='probability a sample is dropped')
+    p.add_argument('--duplicate', type=float, default=0.0,
+                   help='probability a sample is sent twice')
+    p.add_argument('--reorder', type=float, default=0.0,
+                   help='probability a sample is sent after the next one')
+    p.add_argument('--command-drop', type=float, default=0.0,
+                   help='probability a received command is thrown away')
+    p.add_argument('--fault-seed', type=int, default=0, help='seed of the injected faults')
+    p.add_argument('--rt-priority', type=int, default=0,
+                   help='run under SCHED_FIFO at this priority (1-99; needs root or '
+                        'CAP_SYS_NICE; 0: normal scheduling)')
+    p.add_argument('--duration', type=float, default=0.0, help='stop after this many seconds')
+    p.add_argument('--stats', default='', help='write the counters (JSON) here at exit')
+    p.add_argument('--record-ticks', action='store_true',
+                   help='include per-tick (seq, t_ns, on_time, applied_answers, ao) and '
+                        'every command latency in --stats')
+    return p
+
+
+def config_from_args(args):
+    from dataclasses import replace
+    faults = FaultInjection(args.drop, args.duplicate, args.reorder, args.command_drop,
+                            args.fault_seed)
+    cfg = TargetConfig(host=args.host, port=args.port, rate_hz=args.rate,
+                       safe_voltage=args.safe_voltage, host_timeout_s=args.host_timeout,
+                       command_window=args.command_window, faults=faults,
+                       record_ticks=args.record_ticks)
+    return cfg, replace(PlantParams(), seed=args.seed)
+
+
+def write_stats(path, emulator, counts):
+    out = {'counts': counts, 'port': emulator.port, 'rate_hz': emulator.config.rate_hz}
+    if emulator.config.record_ticks:
+        out['ticks'] = emulator.ticks
+        out['command_latencies_ns'] = emulator.command_latencies
+    with open(path, 'w') as f:
+        json.dump(out, f)
+
+
+def main(argv=None):
+    """Run the emulator outside ROS; prints one 'listening' line, exits on SIGINT/SIGTERM."""
+    args = build_parser().parse_args(argv)
+    try:
+        cfg, plant_params = config_from_args(args)
+        emu = TargetEmulator(cfg, plant_params)
+    except (ValueError, OSError) as e:
+        print(f'target_emulator: {e}', file=sys.stderr)
+        return 2
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: emu.stop())
+    refused = set_realtime_priority(args.rt_priority)
+    if refused:
+        print(f'target_emulator: {refused}; running with normal scheduling',
+              file=sys.stderr)
+    print(f'target_emulator listening on {cfg.host}:{emu.port} at {cfg.rate_hz:g} Hz',
+          flush=True)
+    try:
+        counts = emu.run(args.duration or None)
+    finally:
+        emu.close()
+    if args.stats:
+        write_stats(args.stats, emu, counts)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
