@@ -63,12 +63,30 @@ def _laser(collector):
     return np.array([seen[k] for k in sorted(seen)])
 
 
-def _drive(collector):
-    # The drive for the final sample may or may not arrive before the run is stopped:
-    # compare the commands the plant actually applied (one per step before the end).
+def _drives(collector):
+    # The commands the plant applied (one per step before the end), by stamp. The drive
+    # for the final sample may or may not arrive before the run is stopped, and the
+    # runner's subscription can see the controller's publisher a moment before that
+    # publisher sees it, so the very first drive may not reach the runner (DDS
+    # discovery is not symmetric): compare by stamp, over what both runs received.
     end = collector.last_stamp_ns
-    return np.array([m.effort[0] for m in collector.messages['drive']
-                     if m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec < end])
+    out = {}
+    for m in collector.messages['drive']:
+        t = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+        if t < end:
+            out.setdefault(t, m.effort[0])
+    return out
+
+
+def _drive(collector):
+    d = _drives(collector)
+    return np.array([d[k] for k in sorted(d)])
+
+
+def _common(a, b, steps):
+    keys = sorted(set(a) & set(b))
+    assert len(keys) >= steps - 1, (len(keys), steps)
+    return np.array([a[k] for k in keys]), np.array([b[k] for k in keys])
 
 
 def _hysteresis(collector):
@@ -96,7 +114,8 @@ def test_processes_give_bit_identical_results_to_composed():
     composed = _run(_params(cycles), cycles=cycles)
     separate = _run(_params(cycles), processes=True, cycles=cycles)
     assert np.array_equal(_laser(composed), _laser(separate))
-    assert np.array_equal(_drive(composed), _drive(separate))
+    a, b = _common(_drives(composed), _drives(separate), int(round(cycles / F * RATE)))
+    assert np.array_equal(a, b)
     assert _hysteresis(composed) == _hysteresis(separate)
 
 
@@ -116,10 +135,10 @@ def test_live_ki_change_takes_effect_without_a_bump():
         assert client.spin_until(lambda: collector.last_stamp_ns >= half, 120.0)
         assert client.set_parameters('/pi_controller', {'ki': new_ki}) == [(True, '')]
 
-    baseline = _drive(_run(_params(cycles), cycles=cycles))
+    base_run = _run(_params(cycles), cycles=cycles)
     changed = _run(_params(cycles), cycles=cycles, during=change_mid_run)
-    drive = _drive(changed)
-    assert len(drive) == len(baseline)
+    drive, baseline = _common(_drives(changed), _drives(base_run),
+                              int(round(cycles / F * RATE)))
     differ = np.nonzero(drive != baseline)[0]
     assert differ.size > 0, 'the ki change had no effect'
     k = differ[0]

@@ -44,7 +44,7 @@ class BoucWenCompensator(Node):
         self.inverse = InverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
                                       v['v_max'])
         self.last_ns = None
-        self.last_msg = None
+        self.sent = {}          # stamp ns -> feedforward message, the last few
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'feedforward')
         lockstep_subscription(self, JointState, 'reference', self._on_reference)
@@ -62,8 +62,10 @@ class BoucWenCompensator(Node):
 
     def _on_reference(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if self.last_ns is not None and t_ns == self.last_ns and self.last_msg is not None:
-            self.pub.publish(self.last_msg)     # a re-sent step: answer it again
+        if t_ns in self.sent:
+            # A re-sent step (the plant re-sends a stalled one and the reference generator
+            # follows): answer it again, e.g. for a controller that matched us late.
+            self.pub.publish(self.sent[t_ns])
             return
         if not self.guard.stamp(t_ns, self.last_ns):
             return
@@ -78,8 +80,11 @@ class BoucWenCompensator(Node):
             return      # refused whole; the real reference for this step still counts
         v = self.inverse.step(y)
         self.last_ns = t_ns
-        self.last_msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
-        self.pub.publish(self.last_msg)
+        msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
+        self.sent[t_ns] = msg
+        if len(self.sent) > 16:       # more than any lookahead: the oldest can go
+            del self.sent[min(self.sent)]
+        self.pub.publish(msg)
 
 
 def main(args=None):

@@ -60,6 +60,7 @@ class PIControllerNode(Node):
         self.refs = {}      # stamp ns -> (displacement m, voltage V)
         self.ffs = {}       # stamp ns -> feedforward V
         self.last_ns = None
+        self.last_drive = None
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'drive')
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
@@ -78,6 +79,11 @@ class PIControllerNode(Node):
     # message for that step still counts when it comes.
     def _on_measurement(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
+        if t_ns == self.last_ns and self.last_drive is not None:
+            # The plant re-sent a stalled step: its drive was lost (e.g. the plant's
+            # subscription matched us late). Answer it again; the state is not touched.
+            self.pub.publish(self.last_drive)
+            return
         fb = self.guard.value(entry(msg, self.params['feedback'], 'position'),
                               MAX_DISPLACEMENT_M, 'feedback')
         if math.isfinite(fb) and self.guard.stamp(t_ns, self.last_ns):
@@ -125,7 +131,8 @@ class PIControllerNode(Node):
             for d in (self.meas, self.refs, self.ffs):
                 for k in [k for k in d if k <= t_ns]:
                     del d[k]
-            self.pub.publish(joint_state(t_ns, ('drive',), effort=(u,)))
+            self.last_drive = joint_state(t_ns, ('drive',), effort=(u,))
+            self.pub.publish(self.last_drive)
 
 
 def main(args=None):
