@@ -61,8 +61,14 @@ def prepare(sc):
     return params, analysis, ref
 
 
-def evaluate_checks(checks, report):
-    """Each scenario check against the report: name, limit, measured, passed, source."""
+def evaluate_checks(checks, report, sweep_top_hz=None):
+    """Each scenario check against the report: name, limit, measured, passed, source.
+
+    A chirp whose response never falls 3 dB below its low-frequency level within the
+    sweep has no -3 dB frequency: its bandwidth is above the sweep's top frequency
+    (`sweep_top_hz`), which is then reported as a lower bound (Section 4.4's reading:
+    "at 100 Hz the magnitude is still higher than -3 dB").
+    """
     out = []
     for c in checks:
         value = report.get(c['metric'])
@@ -70,10 +76,17 @@ def evaluate_checks(checks, report):
             value = value.get('mean')
         measured = float(value) if isinstance(value, (int, float)) else math.nan
         kind, limit = ('max', c['max']) if 'max' in c else ('min', c['min'])
+        bound = ''
+        if (c['metric'] == 'bandwidth_3db_hz' and not math.isfinite(measured)
+                and sweep_top_hz and not report.get('problems')):
+            measured, bound = float(sweep_top_hz), 'above the sweep: at least'
         passed = math.isfinite(measured) and (measured <= limit if kind == 'max'
                                               else measured >= limit)
-        out.append({'metric': c['metric'], kind: limit, 'measured': measured,
-                    'passed': bool(passed), 'source': c.get('source', '')})
+        entry = {'metric': c['metric'], kind: limit, 'measured': measured,
+                 'passed': bool(passed), 'source': c.get('source', '')}
+        if bound:
+            entry['bound'] = bound
+        out.append(entry)
     return out
 
 
@@ -131,7 +144,8 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     report['scenario'] = sc.name
     report['reproduces'] = sc.reproduces
     report['thesis'] = sc.thesis
-    report['checks'] = evaluate_checks(sc.checks, report)
+    top = max(ref.f0_hz, ref.f1_hz) if ref.kind == 'chirp' else None
+    report['checks'] = evaluate_checks(sc.checks, report, top)
     report['wall_time_s'] = wall
     report['simulated_time_s'] = float(ref.duration)
     report['steps'] = steps

@@ -97,3 +97,16 @@ def test_bad_scenario_files_fail_before_anything_starts(tmp_path, capsys, text, 
     assert code == experiment.EXIT_BAD_INPUT
     assert len(err.splitlines()) == 1 and 'bad.yaml' in err and expected in err, err
     assert not (tmp_path / 'out').exists()
+
+
+def test_a_bandwidth_beyond_the_sweep_counts_as_at_least_its_top():
+    # Section 4.4: "at 100 Hz the magnitude is still higher than -3 dB" -- a 0.1-100 Hz
+    # sweep that never falls 3 dB has no -3 dB frequency, and the bandwidth is > 100 Hz.
+    check = [{'metric': 'bandwidth_3db_hz', 'min': 100.0, 'source': 'Section 4.4'}]
+    ok = experiment.evaluate_checks(check, {'bandwidth_3db_hz': None, 'problems': []}, 100.0)
+    assert ok[0]['passed'] and ok[0]['measured'] == 100.0 and ok[0]['bound']
+    # ...but not when the analysis reported a problem, nor with a sweep that stops short.
+    bad = experiment.evaluate_checks(check, {'bandwidth_3db_hz': None,
+                                             'problems': ['no coherent bins']}, 100.0)
+    short = experiment.evaluate_checks(check, {'bandwidth_3db_hz': None, 'problems': []}, 50.0)
+    assert not bad[0]['passed'] and not short[0]['passed']
