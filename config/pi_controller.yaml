@@ -19,5 +19,8 @@
     antiwindup: 'back_calculation'
     # Back-calculation time constant (0: kp/ki) [s]; control_toolbox
     tracking_time_constant: 0.0
-    # Nominal step rate (sets the first step dt) [Hz]; read-only
-    control_rate_hz: 10000.0
+    # Nominal step rate, sets the first step dt (0: the plant's default, 10 kHz in simulated time, 1 kHz in real time) [Hz]; plant_simulator.control_rate; read-only
+    control_rate_hz: 0.0
+    # Real time at 1 kHz: use kp 1.0e6 and ki 1.5e9 instead (pi_controller.REALTIME_GAINS, docs/performance.md)
+    # Start from the voltage the stack holds (the first drive equals it, the integral takes up the difference): auto = in real time, and in simulated time when the stack holds more than 1 mV (a fresh simulated run starts as core.loop.simulate does); docs/faults.md; read-only
+    join_held_voltage: 'auto'

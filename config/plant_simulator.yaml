@@ -21,7 +21,7 @@
     coupling: 0.6854663774403471
     # Nozzle-point displacement per APA-tip displacement, d_f/d_p [1]; Table 13: 3.6/4.5
     lever: 0.8
-    # Amplifier driving the stack; Section 3.6 (LA75C voltage) / Section 4.3 (charge)
+    # Amplifier driving the stack (auto: chosen from the drive frequency, docs/beyond_thesis_plant.md); Section 3.6 (LA75C voltage) / Section 4.3 (charge)
     amplifier_mode: 'voltage'
     # Lowest amplifier output (piezo) voltage [V]; Section 3.6: -20 V
     v_min: -20.0
@@ -51,8 +51,23 @@
     laser_quantum_m: 1.0e-09
     # Seed of the sensor noise (runs are reproducible); read-only
     seed: 0
-    # Control step rate (one drive command per step) [Hz]; docs/model.md: Table 7 needs several kHz; read-only
-    control_rate_hz: 10000.0
+    # Beyond the thesis (issue 10, docs/beyond_thesis_plant.md): off by default
+    # Bouc-Wen A follows the input rate (the hysteresis growth of Table 15), else Table 12's fixed set; docs/beyond_thesis_plant.md
+    rate_dependent: false
+    # Rate law: open-loop 0-150 V hysteresis at 1 Hz [%]; least squares on Table 15
+    rate_law_hys_ref_percent: 14.168925374915752
+    # Rate law: hysteresis growth per decade of frequency [%/decade]; least squares on Table 15
+    rate_law_slope_percent_per_decade: 2.25040987493703
+    # amplifier_mode 'auto': voltage drive below, charge drive above this dominant drive frequency [Hz]; Section 5.3: 10 Hz
+    drive_select_crossover_hz: 10.0
+    # amplifier_mode 'auto': the side the crossover frequency itself belongs to; Table 16 ran 10 Hz on voltage drive
+    drive_select_boundary: 'voltage'
+    # amplifier_mode 'auto': least time between two hand-overs [s]; 5 cycles at 10 Hz (Tables 16/17)
+    drive_select_min_dwell_s: 0.5
+    # Largest stack-voltage change a voltage/charge hand-over adds per control step [V]; 0.1 um sensor noise (Section 3.7) / (d coupling lever)
+    max_handover_step_v: 0.3026927764717832
+    # Control step rate (one drive command per step; 0: the time mode's default, 10 kHz lockstep, 1 kHz real time) [Hz]; docs/model.md: Table 7 needs several kHz in simulation; Section 1.4: the laser samples at 1 kHz, the rate this host sustains in real time (docs/performance.md); read-only
+    control_rate_hz: 0.0
     # lockstep: simulated time, plant owns /clock; realtime: wall-clock steps; read-only
     time_mode: 'lockstep'
     # Step the plant (false: hold, for a runner that starts it once the graph is up)
@@ -63,7 +78,9 @@
     duration_s: 0.0
     # Wall time without the drive for the current step before the measurement is published again [s]
     lockstep_timeout_s: 1.0
-    # Real time: no fresh drive for this long drives the stack to safe_voltage and raises a fault [s]; Section 3.6 emergency stop
+    # Lockstep: wall time without the drive for the current step before the plant raises a command-timeout fault and steps on its own at safe_voltage, one step per 10 ms wall poll, until a drive comes back (0: off) [s]; Section 3.6 emergency stop; 5 x lockstep_timeout_s so re-sending gets its chances first and a slow graph never trips it (docs/performance.md)
+    lockstep_watchdog_s: 5.0
+    # Real time: no fresh drive received for this long drives the stack to safe_voltage and raises a fault [s]; Section 3.6 emergency stop
     command_timeout_s: 0.05
     # Voltage applied on a command timeout [V]
     safe_voltage: 0.0

@@ -31,5 +31,6 @@
     f1_hz: 100.0
     # Chirp frequency law
     method: 'linear'
-    # Step rate, the same as the plant's: sets the one-step lookahead [Hz]; read-only
-    control_rate_hz: 10000.0
+    # Step rate, the same as the plant's: sets the lookahead step [Hz]; read-only;
+    # 0: the plant's default, 10 kHz in simulated time, 1 kHz in real time
+    control_rate_hz: 0.0

@@ -123,6 +123,7 @@ def report_markdown(report):
                   f"| -3 dB bandwidth | {_fmt(report['bandwidth_3db_hz'])} Hz |",
                   f"| -90 deg crossing | {_fmt(report['phase_90_hz'])} Hz |",
                   f"| resonance | {_fmt(report['resonance_hz'])} Hz |"]
+    lines += _beyond_thesis_lines(report)
     lines += ['', '## Specification', '', '| criterion | limit | measured | passed | margin |',
               '|---|---|---|---|---|']
     for row in report['spec']:
@@ -133,6 +134,23 @@ def report_markdown(report):
     if report['plots']:
         lines += ['', '## Plots', ''] + [f'![{p}]({p})' for p in report['plots']]
     return '\n'.join(lines) + '\n'
+
+
+def _beyond_thesis_lines(report):
+    # Issue 10's figures, in runs that have them (bag.analysis module docstring).
+    rows = []
+    if 'drive_mode' in report:
+        rows += [f"| last drive mode | {report['drive_mode']} |",
+                 f"| hand-overs | {_fmt(report.get('handovers'))} |",
+                 f"| largest hand-over step | {_fmt(report.get('handover_max_step_v'))} V |",
+                 f"| drive frequency estimate | {_fmt(report.get('drive_f_hz'))} Hz |"]
+    if 'estimate_count' in report:
+        rows += [f"| compensator estimates | {report['estimate_count']} |"]
+        rows += [f"| final estimate {k} | {_fmt(report.get(f'estimate_{k}'), digits=4)} |"
+                 for k in ('A', 'B', 'C', 'd')]
+    if not rows:
+        return []
+    return ['', '## Beyond the thesis', '', '| figure | value |', '|---|---|'] + rows
 
 
 def _parser():

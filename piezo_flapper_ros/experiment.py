@@ -7,7 +7,9 @@ No launch file: the runner starts the five nodes itself (composed in one process
 process each with --processes), waits for the whole graph, records every topic into
 <out>/<name>/bag, starts the held plant over its parameter service, runs the scenario in
 simulated time, stops everything and analyses the bag into report.json/report.md/plots.
-Exit status: 0 all checks pass, 1 a check failed, 2 bad input, 3 the run failed.
+Exit status: 0 all checks pass, 1 a check failed, 2 bad input, 3 the run failed (a
+timeout), 4 a node process died (the one line names it: node, pid, signal; the bag is
+closed and readable, <out>/<name>/fault.json says what was recorded; docs/faults.md).
 """
 
 import argparse
@@ -19,9 +21,12 @@ import threading
 import time
 
 from . import scenario as scn
-from .graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from .graph import Client, Collector, Graph, graph_parameters, NodeDied, run_lockstep
 
-EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUN_FAILED = 0, 1, 2, 3
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUN_FAILED, EXIT_NODE_DIED = 0, 1, 2, 3, 4
+# After the run (or a death) the recorder may still be taking messages from its queues:
+# it is given this long to catch up with what the runner itself received.
+DRAIN_TIMEOUT_S = 5.0
 
 
 def _reference(params):
@@ -90,8 +95,14 @@ def evaluate_checks(checks, report, sweep_top_hz=None):
     return out
 
 
-def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
-    """Run one scenario; return its report dict (also written to <out_dir>/<name>/)."""
+def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=None):
+    """Run one scenario; return its report dict (also written to <out_dir>/<name>/).
+
+    on_graph(graph) is called once the graph is up and recorded, before the plant starts
+    (fault injection, tools). A node process that dies raises graph.NodeDied after the
+    bag is closed, with `bag` and `recorder` (its counters) filled in and
+    <out_dir>/<name>/fault.json written.
+    """
     from .analyze import analyze_bag
     from .bag.recorder import BagRecorder, snapshot_parameters
 
@@ -108,6 +119,8 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     client = Client(f'experiment_{os.getpid()}')
     graph = Graph(params, processes=processes, log_dir=run_dir if processes else None)
     recorder = None
+    collector = None
+    died = None
     # The recorder gets a node, context and executor thread of its own: spun by the
     # runner's loop it would cost one wake-up of that loop per message (half the speed).
     rec = Client(f'recorder_{os.getpid()}')
@@ -127,16 +140,26 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
         if not client.spin_until(lambda: all(s.get_publisher_count() > 0
                                              for s in recorder._subs), 30.0):
             raise TimeoutError('the recorder did not meet the publishers within 30 s')
+        if on_graph is not None:
+            on_graph(graph)
         run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress)
         # Let the last messages of the other topics (drive, analysis) reach the bag.
         client.spin_until(lambda: False, 0.5)
+    except NodeDied as e:
+        died = e
+        raise
     finally:
+        if recorder is not None:
+            _drain(client, recorder, collector)
         graph.stop()
         if rec_thread is not None:
             rec.executor.shutdown(timeout_sec=5.0)
             rec_thread.join(5.0)
         if recorder is not None:
             recorder.close()
+            if died is not None:
+                died.bag, died.recorder = bag_path, recorder.status()
+                _write_fault(run_dir, died)
         rec.close()
         client.close()
     wall = time.monotonic() - t_wall
@@ -153,6 +176,30 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None):
     with open(os.path.join(run_dir, 'report.json'), 'w') as f:
         json.dump(report, f, indent=2, sort_keys=True, default=_json_default)
     return report
+
+
+def _drain(client, recorder, collector):
+    # Everything the runner's own subscription got, the recorder's got too (both are
+    # reliable, keep-all or deep): wait, bounded, until its count has caught up.
+    if collector is None:
+        return
+    topic = recorder.node.resolve_topic_name('measurement')
+
+    def caught_up():
+        return recorder.status()['received'].get(topic, 0) >= len(
+            collector.messages['measurement'])
+
+    client.spin_until(caught_up, DRAIN_TIMEOUT_S)
+
+
+def _write_fault(run_dir, died):
+    fault = {'message': died.line(), 't_sim_s': died.t_sim_s, 'bag': died.bag,
+             'recorder': died.recorder,
+             'deaths': [{'node': d.name, 'pid': d.pid, 'returncode': d.returncode,
+                         'signal': d.signal, 'last_line': d.last_line}
+                        for d in died.deaths]}
+    with open(os.path.join(run_dir, 'fault.json'), 'w') as f:
+        json.dump(fault, f, indent=2, sort_keys=True)
 
 
 def _spin_quietly(executor):
@@ -193,6 +240,9 @@ def main(argv=None):
     except scn.ScenarioError as e:
         print(f'experiment: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    except NodeDied as e:
+        print(f'experiment: run aborted: {e.line()}', file=sys.stderr)
+        return EXIT_NODE_DIED
     except (TimeoutError, RuntimeError, ValueError) as e:
         print(f'experiment: run failed: {e}', file=sys.stderr)
         return EXIT_RUN_FAILED

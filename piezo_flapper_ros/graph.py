@@ -66,8 +66,10 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1):
     out['plant_simulator']['time_mode'] = time_mode
     # Held until the runner has seen the whole graph, then started over its service.
     out['plant_simulator']['running'] = False
-    # reference_generator, pi_controller, hysteresis_analyzer + the listeners.
-    out['plant_simulator'].setdefault('min_subscribers', 3 + listeners)
+    # reference_generator, pi_controller, hysteresis_analyzer (+ an adaptive compensator)
+    # + the listeners.
+    adaptive = bool(out['bouc_wen_compensator'].get('adaptive', False))
+    out['plant_simulator'].setdefault('min_subscribers', 3 + adaptive + listeners)
     return out
 
 
@@ -84,6 +86,8 @@ class Graph:
         self._ctx = None
         self._executor = None
         self._thread = None
+        self._tmp = None
+        self._logs = {}
         self.composed = {}
 
     # -- lifecycle --------------------------------------------------------------------
@@ -118,26 +122,46 @@ class Graph:
 
     def _start_processes(self):
         self._tmp = tempfile.TemporaryDirectory(prefix='pfr_graph_')
-        env = dict(os.environ)
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env['PYTHONPATH'] = root + os.pathsep + env.get('PYTHONPATH', '')
         for name in self.nodes:
-            fq = f'{self.namespace}/{name}' if self.namespace else f'/{name}'
+            fq = self.fq(name)
             pfile = os.path.join(self._tmp.name, f'{name}.yaml')
             with open(pfile, 'w') as f:
                 yaml.safe_dump({fq: {'ros__parameters': self.node_params.get(name, {})}}, f)
-            cmd = [sys.executable, '-m', f'piezo_flapper_ros.nodes.{name}', '--ros-args',
-                   '--params-file', pfile]
-            if self.namespace:
-                cmd += ['-r', f'__ns:={self.namespace}']
-            out = subprocess.DEVNULL
-            if self.log_dir:
-                out = open(os.path.join(self.log_dir, f'{name}.log'), 'w')
+            self._spawn(name)
+
+    def _spawn(self, name):
+        env = dict(os.environ)
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env['PYTHONPATH'] = root + os.pathsep + env.get('PYTHONPATH', '')
+        pfile = os.path.join(self._tmp.name, f'{name}.yaml')
+        cmd = [sys.executable, '-m', f'piezo_flapper_ros.nodes.{name}', '--ros-args',
+               '--params-file', pfile]
+        if self.namespace:
+            cmd += ['-r', f'__ns:={self.namespace}']
+        # Without a log folder the output still goes to a file: a node that dies says
+        # why in its last line, which the runner reports (deaths()).
+        log = os.path.join(self.log_dir or self._tmp.name, f'{name}.log')
+        out = open(log, 'a')
+        self._logs[name] = log
+        try:
             self.procs[name] = subprocess.Popen(cmd, env=env, stdout=out, stderr=out,
                                                 start_new_session=True,
                                                 preexec_fn=_die_with_parent)
+        finally:
+            out.close()
+        return self.procs[name].pid
+
+    def restart(self, name):
+        """Start a node process again with the same parameter file (after it died); pid."""
+        p = self.procs.get(name)
+        if p is None:
+            raise ValueError(f'{name} is not a node process of this graph')
+        if p.poll() is None:
+            raise RuntimeError(f'{name} (pid {p.pid}) is still running')
+        return self._spawn(name)
 
     def stop(self, timeout=10.0):
+        """Stop every node (SIGINT, SIGKILL after `timeout` s); never waits longer."""
         for name, p in self.procs.items():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
@@ -147,7 +171,7 @@ class Graph:
                 p.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.kill()
-                p.wait()
+                p.wait(5.0)
         if self._ctx is not None:
             self._executor.shutdown(timeout_sec=timeout)
             rclpy.try_shutdown(context=self._ctx)
@@ -163,6 +187,15 @@ class Graph:
         """Names of node processes that have exited."""
         return [n for n, p in self.procs.items() if p.poll() is not None]
 
+    def deaths(self):
+        """Return the node processes that have exited, as Death records (name, pid, how, why)."""
+        out = []
+        for name, p in self.procs.items():
+            rc = p.poll()
+            if rc is not None:
+                out.append(Death(name, p.pid, rc, _last_line(self._logs.get(name))))
+        return out
+
     def __enter__(self):
         return self.start()
 
@@ -171,6 +204,67 @@ class Graph:
 
     def fq(self, name):
         return f'{self.namespace}/{name}' if self.namespace else f'/{name}'
+
+
+class Death:
+    """One node process that exited: name, pid, exit status or signal, its last log line."""
+
+    def __init__(self, name, pid, returncode, last_line=''):
+        self.name, self.pid, self.returncode = name, pid, returncode
+        self.last_line = last_line
+        self.signal = signal.Signals(-returncode).name if returncode < 0 else None
+
+    def __str__(self):
+        how = (f'killed by {self.signal}' if self.signal else
+               f'exited with status {self.returncode}')
+        why = f' ({self.last_line})' if self.last_line and not self.signal else ''
+        return f'{self.name} (pid {self.pid}) {how}{why}'
+
+
+class NodeDied(RuntimeError):
+    """A node process of the graph exited while the runner needed it.
+
+    `deaths` lists the Death records; `t_sim_s` is the plant time the runner had seen
+    (None before the run started). The runner that catches it may add `bag` and
+    `recorder` (its status counters) before reporting.
+    """
+
+    def __init__(self, deaths, t_sim_s=None, during='the run'):
+        self.deaths = list(deaths)
+        self.t_sim_s = t_sim_s
+        self.during = during
+        self.bag = None
+        self.recorder = None
+        super().__init__(self.line())
+
+    def line(self):
+        """Return the one-line report: which node, pid, signal or status, when."""
+        at = f' at t = {self.t_sim_s:.6g} s plant time' if self.t_sim_s is not None else ''
+        text = (f'node process died during {self.during}: '
+                + '; '.join(map(str, self.deaths)) + at)
+        if self.bag is not None:
+            text += f'; bag {self.bag} closed'
+            if self.recorder is not None:
+                text += f' with {self.recorder["written"]} messages'
+        return text
+
+    def __str__(self):
+        return self.line()
+
+
+def _last_line(path):
+    # The last non-empty line of a node's log, one line, for the death report.
+    if not path:
+        return ''
+    try:
+        with open(path, 'rb') as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 4096))
+            lines = [ln.strip() for ln in f.read().decode(errors='replace').splitlines()]
+    except OSError:
+        return ''
+    lines = [ln for ln in lines if ln]
+    return lines[-1][:300] if lines else ''
 
 
 def _die_with_parent():
@@ -265,9 +359,11 @@ class Client:
                     return False
             return True
 
-        if not self.spin_until(ready, timeout, poll=0.05):
-            raise TimeoutError(f'graph {ns or "/"} not complete within {timeout} s '
-                               f'(dead processes: {graph.dead() or "none"})')
+        # A node that exits at start (a bad parameter file: exit 2) ends the wait at once.
+        if not self.spin_until(lambda: ready() or bool(graph.dead()), timeout, poll=0.05):
+            raise TimeoutError(f'graph {ns or "/"} not complete within {timeout} s')
+        if graph.dead():
+            raise NodeDied(graph.deaths(), during='start-up')
 
 
 class Collector:
@@ -298,14 +394,39 @@ class Collector:
                 self.last_stamp_ns = max(self.last_stamp_ns, t)
 
 
-def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None):
+def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, linger_s=None):
     """Start the held plant and spin until the measurement stamped end_ns has arrived.
 
-    on_progress(t_sim_s) is called about twice a second. Raises TimeoutError (or
-    RuntimeError naming a dead node process) instead of waiting forever.
+    on_progress(t_sim_s) is called about twice a second. Raises TimeoutError, or
+    NodeDied (a RuntimeError naming the node, its pid and signal) as soon as a node
+    process exits, instead of waiting forever. Before raising NodeDied it goes on
+    spinning while the plant is alive, for at most `linger_s` s of wall time (default:
+    the plant's lockstep_watchdog_s + 1 s), until the plant has raised its fault and
+    its piezo voltage has reached safe_voltage: the safe state lands in what is
+    recorded (docs/faults.md).
     """
-    if not client.spin_until(collector.matched, 30.0):
+    from diagnostic_msgs.msg import DiagnosticArray
+    faults = []
+
+    def on_diagnostics(msg):
+        # rclpy gives the byte field as bytes (ERROR is 2).
+        faults.extend(st.message for st in msg.status
+                      if int.from_bytes(bytes(st.level), 'little') >= 2)
+
+    diag_sub = client.node.create_subscription(
+        DiagnosticArray, f'{graph.namespace}/diagnostics', on_diagnostics, 100)
+    try:
+        _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s,
+                      faults)
+    finally:
+        client.node.destroy_subscription(diag_sub)
+
+
+def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s, faults):
+    if not client.spin_until(lambda: collector.matched() or bool(graph.dead()), 30.0):
         raise TimeoutError('the runner\'s subscriptions did not meet their publishers in 30 s')
+    if graph.dead():
+        raise NodeDied(graph.deaths(), during='start-up')
     ok = client.set_parameters(graph.fq('plant_simulator'), {'running': True})
     if not ok[0][0]:
         raise RuntimeError(f'could not start the plant: {ok[0][1]}')
@@ -319,7 +440,33 @@ def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None):
 
     done = client.spin_until(finished, timeout)
     if graph.dead():
-        raise RuntimeError(f'node process(es) died during the run: {", ".join(graph.dead())}')
+        deaths = graph.deaths()
+        t_sim = max(collector.last_stamp_ns, 0) * 1e-9
+        _linger(client, graph, collector, linger_s, faults)
+        raise NodeDied(deaths, t_sim)
     if not done:
         raise TimeoutError(f'run did not reach t = {end_ns * 1e-9:.6g} s within {timeout} s '
                            f'(last step {collector.last_stamp_ns * 1e-9:.6g} s)')
+
+
+def _linger(client, graph, collector, linger_s, faults):
+    # After a death, keep the rest of the graph (and the recorder) going until the plant
+    # has reached its safe state, or has died too, or linger_s has passed.
+    plant = graph.node_params.get('plant_simulator', {})
+    if linger_s is None:
+        linger_s = float(plant.get('lockstep_watchdog_s', 5.0)) + 1.0
+    safe = float(plant.get('safe_voltage', 0.0))
+
+    def safe_state():
+        if 'plant_simulator' in graph.dead() or 'plant_simulator' not in graph.nodes:
+            return True
+        msgs = collector.messages.get('measurement') or []
+        return bool(faults) and bool(msgs) and all(
+            abs(v - safe) <= SAFE_VOLTAGE_TOL_V for v in msgs[-1].effort)
+
+    client.spin_until(safe_state, linger_s)
+
+
+# The piezo voltage counts as at safe_voltage within this (the drive's noise-free
+# amplifier settles to well below it within a few steps; docs/faults.md).
+SAFE_VOLTAGE_TOL_V = 0.1

@@ -463,3 +463,64 @@ def test_analysis_of_a_bag_whose_recorder_was_killed(tmp_path):
     per = rep['hysteresis_percent']['per_cycle']
     assert 1 <= len(per) < CYCLES
     assert per == full['hysteresis_percent']['per_cycle'][:len(per)]
+
+
+# ------------------------------------------------------------------- beyond the thesis
+
+def _diagnostics(t_ns, statuses):
+    """Serialised DiagnosticArray: statuses = [(name, {key: value string})]."""
+    store = ts()
+    t = store.types
+    arr = t['diagnostic_msgs/msg/DiagnosticArray'](
+        header=t['std_msgs/msg/Header'](
+            stamp=t['builtin_interfaces/msg/Time'](sec=t_ns // 10**9, nanosec=t_ns % 10**9),
+            frame_id=''),
+        status=[t['diagnostic_msgs/msg/DiagnosticStatus'](
+            level=0, name=name, message='ok', hardware_id='simulator',
+            values=[t['diagnostic_msgs/msg/KeyValue'](key=k, value=v) for k, v in kv.items()])
+            for name, kv in statuses])
+    return bytes(store.serialize_cdr(arr, 'diagnostic_msgs/msg/DiagnosticArray'))
+
+
+def test_drive_status_and_final_estimate_become_numbers_checks_can_test(tmp_path):
+    from piezo_flapper_ros.experiment import evaluate_checks
+    msgs, *_ = sine_run()
+    end = msgs[-1][1]
+    plant = {'steps': '5000', 'drive_f_hz': '99.7', 'rate_f_eq_hz': '98.1'}
+    # The plant's status before and after its hand-over (voltage -> charge); the
+    # analyzer's status, later in the bag and with a drive_mode of its own, is not
+    # the plant's and must be ignored.
+    diag = [('/diagnostics', end + 1, _diagnostics(0, [('/plant_simulator', dict(
+                plant, drive_mode='voltage', handovers='0', handover_max_step_v='0.0'))])),
+            ('/diagnostics', end + 2, _diagnostics(1, [('/plant_simulator', dict(
+                plant, drive_mode='charge', handovers='1',
+                handover_max_step_v='0.25'))])),
+            ('/diagnostics', end + 3, _diagnostics(2, [('/hysteresis_analyzer', {
+                'drive_mode': 'voltage', 'handovers': '7'})]))]
+    # Two estimates; the report keeps the last (names as bouc_wen_compensator sends them).
+    names = ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen_d')
+    est = [('/compensator_estimate', end + 4 + i, encode_joint_state(i, names, values))
+           for i, values in enumerate([(0.1, 0.02, 0.001, 1.0), (0.125, 0.025, -0.005, 1.0)])]
+    topics = dict(TOPICS, **{'/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+                             '/compensator_estimate': JS})
+    write_bag(tmp_path / 'b', topics, msgs + diag + est, SINE_INFO)
+    rep = _analyze(tmp_path / 'b')
+    assert rep['drive_mode'] == 'charge' and rep['drive_mode_charge'] == 1.0
+    assert rep['handovers'] == 1.0 and rep['handover_max_step_v'] == 0.25
+    assert rep['drive_f_hz'] == 99.7 and rep['rate_f_eq_hz'] == 98.1
+    assert (rep['estimate_A'], rep['estimate_B'], rep['estimate_C'], rep['estimate_d']) == \
+        (0.125, 0.025, -0.005, 1.0)
+    assert rep['estimate_count'] == 2
+    # The loop figures are those of the same run without these topics.
+    plain = _analyze(_write(tmp_path / 'plain', msgs))
+    assert rep['hysteresis_percent'] == plain['hysteresis_percent']
+    assert not set(rep) - set(plain) - {
+        'drive_mode', 'drive_mode_charge', 'handovers', 'handover_max_step_v', 'drive_f_hz',
+        'rate_f_eq_hz', 'estimate_A', 'estimate_B', 'estimate_C', 'estimate_d',
+        'estimate_count'}
+    assert 'drive_mode' not in plain and 'estimate_count' not in plain
+    checks = evaluate_checks([{'metric': 'drive_mode_charge', 'min': 1},
+                              {'metric': 'handover_max_step_v', 'max': 0.2},
+                              {'metric': 'estimate_count', 'min': 1}], rep)
+    assert [c['passed'] for c in checks] == [True, False, True]
+    assert '| last drive mode | charge |' in cli.report_markdown(rep)

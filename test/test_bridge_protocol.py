@@ -19,7 +19,7 @@ from piezo_flapper_ros.bridge import protocol as P
 from piezo_flapper_ros.bridge.target import FaultInjection, TargetConfig, TargetEmulator
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.plant import Plant
-from piezo_flapper_ros.nodes.hardware_bridge import SafetyGate
+from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, SafetyGate
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
 u32 = st.integers(min_value=0, max_value=2**32 - 1)
@@ -211,16 +211,45 @@ def test_gate_clamps_slews_from_the_applied_ao_and_rejects_non_finite():
 def test_gate_watchdog_counts_samples_and_ramps_to_safe():
     g = _gate(safe_voltage=2.0)                # 0.05 s at 1 ms = 50 samples
     g.start(0, 25.0)                           # the target applies 25 V
-    assert g.on_drive(10, 25.0) == 25.0        # answers sample 10
-    assert g.on_sample(60, 0.0, 25.0) is None          # 50 samples on: still fine
-    assert g.on_sample(61, 0.0, 25.0) == pytest.approx(15.0)   # 10 V a sample to safe
+    # The first START_GRACE_S (1 s = 1000 samples) of a stream: a cold graph may lag
+    # that far, neither the watchdog nor the staleness limit is 50 samples yet.
+    assert g.on_sample(999, 0.0, 25.0) is None and not g.watchdog
+    assert g.on_drive(100, 25.0) == 25.0       # 899 samples behind: still fresh
+    s0 = 1100                                  # past the grace
+    assert g.on_drive(s0 + 10, 25.0) == 25.0   # answers sample s0 + 10
+    assert g.on_sample(s0 + 60, 0.0, 25.0) is None          # 50 samples on: still fine
+    assert g.on_sample(s0 + 61, 0.0, 25.0) == pytest.approx(15.0)   # 10 V a sample
     assert g.watchdog and 'command timeout' in g.fault
-    assert g.on_sample(62, 0.0, 15.0) == pytest.approx(5.0)
-    assert g.on_sample(63, 0.0, 5.0) == pytest.approx(2.0)
+    assert g.on_sample(s0 + 62, 0.0, 15.0) == pytest.approx(5.0)
+    assert g.on_sample(s0 + 63, 0.0, 5.0) == pytest.approx(2.0)
     assert g.counts['timeouts'] == 1
-    # A lagging controller answering sample 12 now (51 samples old) is not fresh.
-    assert g.on_drive(12, 4.0) is None and g.counts['stale_commands'] == 1 and g.watchdog
-    assert g.on_drive(40, 4.0) == pytest.approx(4.0) and not g.watchdog
+    # A lagging controller answering sample s0 + 12 now (51 samples old) is not fresh.
+    assert g.on_drive(s0 + 12, 4.0) is None and g.counts['stale_commands'] == 1
+    assert g.watchdog
+    assert g.on_drive(s0 + 40, 4.0) == pytest.approx(4.0) and not g.watchdog
+
+
+def test_gate_watchdog_fires_after_the_grace_when_no_drive_ever_comes():
+    g = _gate()
+    assert g.on_sample(1000, 0.0, 0.0) is None          # 1000 samples: the grace
+    assert g.on_sample(1001, 0.0, 0.0) == 0.0 and g.watchdog
+    assert g.counts['timeouts'] == 1 and 'watchdog_answered' not in g.fired
+
+
+def test_gate_default_estop_window_is_the_stroke_plus_the_allowed_overshoot():
+    # Table 5: +-15 um stroke; Table 7: 10 % overshoot -> +-16.5 um; 3 samples latch.
+    assert ESTOP_WINDOW_M == pytest.approx(16.5e-6, rel=1e-12)
+    for sign in (1.0, -1.0):
+        g = _gate(estop_min_m=-ESTOP_WINDOW_M, estop_max_m=ESTOP_WINDOW_M)
+        g.on_drive(0, 10.0)
+        for k in range(1, 200):       # a 0-15 um run's peak with noise (15.1 um) and more
+            assert g.on_sample(k, sign * 16.49e-6, 10.0) is None
+        assert not g.estop
+        for k in (200, 201):
+            g.on_sample(k, sign * 16.51e-6, 10.0)
+        assert not g.estop
+        g.on_sample(202, sign * 16.51e-6, 10.0)
+        assert g.estop and g.counts['estops'] == 1
 
 
 def test_gate_estop_latches_after_consecutive_samples_and_needs_a_reset():

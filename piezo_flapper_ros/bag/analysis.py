@@ -15,6 +15,14 @@ beyond 1 mm is refused as online. Which analysis applies comes from the referenc
 - chirp: core.metrics.frequency_response from the input to the output, its -3 dB
   bandwidth, -90 degree crossing and resonance (coherence >= 0.9 bins).
 
+Beyond the thesis (issue 10), and only when the bag has them: the plant's last
+`diagnostics` status with a drive_mode (amplifier_mode auto or a rate-dependent plant)
+gives the numbers handovers, handover_max_step_v, drive_f_hz, rate_f_eq_hz and
+drive_mode_charge (1.0 when the last drive mode is charge, else 0.0); the last
+`compensator_estimate` of an adaptive compensator gives estimate_A/B/C/d and
+estimate_count (how many were published). They are top-level report keys, so a
+scenario check can test them.
+
 Step and chirp runs keep their grid samples (16 bytes each); the plots get at most a few
 thousand decimated points per curve. Settings come from the bag's run_info (`analysis`,
 then the parameter snapshot), else from the /parameter_events declarations, else from
@@ -36,6 +44,7 @@ from .reader import BagError, decode_joint_state, joint_state_entry, joint_state
 from .recorder import jsonable
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
+DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 PARAMETER_EVENT = 'rcl_interfaces/msg/ParameterEvent'
 CYCLE_KINDS = ('sine', 'triangle', 'ramp')
 KINDS = CYCLE_KINDS + ('step', 'chirp')
@@ -52,6 +61,11 @@ MAX_VOLTAGE_V = 1e3
 # The figures of the online `analysis` topic (nodes/hysteresis_analyzer.FIGURES).
 ONLINE_FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
                   'max_tracking_error', 'rms_tracking_error', 'peak_to_peak')
+# Issue 10 (beyond the thesis): the plant's last status keys, as numbers in the report,
+# and the adaptive compensator's estimate names (bouc_wen_compensator's
+# `compensator_estimate`).
+PLANT_STATUS_NUMBERS = ('handovers', 'handover_max_step_v', 'drive_f_hz', 'rate_f_eq_hz')
+ESTIMATE_NAMES = ('A', 'B', 'C', 'd')
 MAX_LOOP_CYCLES = 10          # loops drawn (the first cycles)
 LOOP_POINTS = 2000            # points per drawn loop
 TIME_POINTS = 20000           # points per time-series curve
@@ -339,6 +353,21 @@ def find_topics(topics, namespace=None):
     return namespace, out
 
 
+def find_status_topics(topics, namespace):
+    """Map 'diagnostics' and 'estimate' to the bag's topics of the right type, if any.
+
+    Neither is needed for the loop figures: a topic missing or of another type is left
+    out, not an error.
+    """
+    out = {}
+    for role, name, msgtype in (('diagnostics', 'diagnostics', DIAGNOSTIC_ARRAY),
+                                ('estimate', 'compensator_estimate', JOINT_STATE)):
+        topic = f'{namespace}/{name}'
+        if topic in topics and topics[topic][0] == msgtype:
+            out[role] = topic
+    return out
+
+
 # ------------------------------------------------------------------------------ analysis
 
 class _Run:
@@ -384,8 +413,66 @@ class _Run:
             self.y.append(y)
 
 
-def _stream(bag, roles, settings, run, online, pairer):
+class _Status:
+    """The plant's last issue-10 status and the compensator's last estimate.
+
+    Diagnostics come seldom (every diagnostics_period_s of plant time, and at each
+    hand-over): the raw messages are kept and only decoded, latest first, at the end.
+    """
+
+    def __init__(self, bag, topics, namespace):
+        self.bag = bag
+        self.topics = topics
+        self.plant = f'{namespace}/plant_simulator'
+        self.diagnostics = []
+        self.estimate = None
+        self.estimates = 0
+
+    def add(self, role, msgtype, raw):
+        if role == 'diagnostics':
+            self.diagnostics.append((msgtype, raw))
+            return
+        _, names, position, _ = _decode(self.bag, msgtype, raw)
+        self.estimate = {k: joint_state_entry(names, position, f'bouc_wen_{k}')
+                         for k in ESTIMATE_NAMES}
+        self.estimates += 1
+
+    def plant_status(self):
+        """Return {key: value string} of the plant's last status message, or None."""
+        for msgtype, raw in reversed(self.diagnostics):
+            msg = self.bag.deserialize(raw, msgtype)
+            for st in msg.status:
+                if st.name == self.plant:
+                    return {kv.key: kv.value for kv in st.values}
+        return None
+
+    def report(self):
+        """Report keys: the plant's drive figures (auto / rate-dependent) and estimate."""
+        out = {}
+        plant = self.plant_status()
+        if plant is not None and 'drive_mode' in plant:
+            out['drive_mode'] = plant['drive_mode']
+            out['drive_mode_charge'] = 1.0 if plant['drive_mode'] == 'charge' else 0.0
+            for key in PLANT_STATUS_NUMBERS:
+                out[key] = _float(plant.get(key))
+        if self.estimate is not None:
+            for k in ESTIMATE_NAMES:
+                out[f'estimate_{k}'] = self.estimate[k]
+            out['estimate_count'] = self.estimates
+        return out
+
+
+def _float(text):
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return None
+
+
+def _stream(bag, roles, settings, run, online, pairer, status=None):
     wanted = {roles[k]: k for k in roles}
+    if status is not None:
+        wanted.update({t: role for role, t in status.topics.items()})
     grid = settings.grid_ns
     stamp = joint_state_stamp_ns
     early = []      # input messages logged before the first measurement
@@ -395,6 +482,9 @@ def _stream(bag, roles, settings, run, online, pairer):
             if role == 'analysis':
                 d = _decode(bag, msgtype, raw)
                 online.append(dict(zip(d[1], d[2])))
+                continue
+            if role in ('diagnostics', 'estimate'):
+                status.add(role, msgtype, raw)
                 continue
             t_ns = stamp(raw)
             if run.t0_ns is None:
@@ -512,7 +602,11 @@ def _num(v):
 
 
 def empty_report():
-    """Every report.json key, with null for what an analysis does not measure."""
+    """Every report.json key, with null for what an analysis does not measure.
+
+    The issue-10 keys (module docstring) are not here: a report has them only when the
+    bag does.
+    """
     none = {'mean': None, 'max': None, 'per_cycle': []}
     return {'kind': None, 'hysteresis_percent': dict(none),
             'hysteresis_input_axis_percent': dict(none), 'max_tracking_error_m': dict(none),
@@ -543,7 +637,8 @@ def analyze(bag, overrides=None):
     pairer = SamplePairer(settings.input_signal, run.sample,
                           has_reference='reference' in stream_roles,
                           has_drive='drive' in stream_roles)
-    _stream(bag, stream_roles, settings, run, online, pairer)
+    status = _Status(bag, find_status_topics(bag.topics, namespace), namespace)
+    _stream(bag, stream_roles, settings, run, online, pairer, status)
     if run.n_samples == 0:
         raise AnalysisError(f'no {settings.output_signal} samples paired with the '
                             f'{settings.input_signal} in the bag')
@@ -609,4 +704,6 @@ def analyze(bag, overrides=None):
             data['bode'] = {'f': f, 'H': h, 'coherence': coh,
                             'phase_deg': phase_deg(h) if f.size else f}
     report['spec'] = _spec_rows(settings.kind, report)
+    # Only runs that have them get these keys: every other report stays as it was.
+    report.update(status.report())
     return jsonable(report), data

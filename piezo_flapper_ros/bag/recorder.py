@@ -43,7 +43,8 @@ RUN_INFO_TYPE = 'std_msgs/msg/String'
 RUN_INFO_KEY = 'piezo_flapper_ros.run_info'
 # Everything a run publishes (relative names resolve in the recording node's namespace).
 DEFAULT_TOPICS = ('measurement', 'reference', 'feedforward', 'drive', 'analysis',
-                  'diagnostics', '/clock', '/parameter_events', '/rosout')
+                  'diagnostics', 'compensator_estimate', '/clock', '/parameter_events',
+                  '/rosout')
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 DEFAULT_CHUNK_BYTES = 64 * 1024
 DEFAULT_DEPTH = 0               # 0: keep all (reliable topics are then lossless)

@@ -1,11 +1,11 @@
 """A real-time target emulator: the plant model behind the bridge protocol, over UDP.
 
 It answers the way the thesis's CompactRIO loop would (Section 3.6): a fixed-rate loop
-that, at each tick, applies the AO command answering the previous sample (or holds the
-last one and flags the sample late), steps the plant one period, samples the AI channels
-and sends them to the host. Its own watchdog drives AO to safe_voltage when the host goes
-silent. Faults can be injected on its side, seeded: dropped, duplicated and reordered
-samples and dropped commands. No ROS here:
+that, at each tick, applies the newest AO command received (flagging the sample late
+unless that command answers the previous sample; none: the last one is held), steps the
+plant one period, samples the AI channels and sends them to the host. Its own watchdog
+drives AO to safe_voltage when the host goes silent. Faults can be injected on its side,
+seeded: dropped, duplicated and reordered samples and dropped commands. No ROS here:
 
     python -m piezo_flapper_ros.bridge.target --port 15230 --rate 1000 --drop 0.01
 
@@ -28,6 +28,9 @@ import time
 
 from . import protocol as P
 from ..core.plant import Plant, PlantParams
+
+
+MAX_COMMAND_WINDOW = 1000     # samples
 
 
 @dataclass
@@ -61,10 +64,14 @@ class TargetConfig:
     safe_voltage: float = 0.0         # V at the piezo, applied when the host goes silent
     host_timeout_s: float = 0.2       # no packet from the host for this long -> safe
     heartbeat_period_s: float = 0.05
-    # 1: only a command answering the sample just sent is applied (plant_simulator's rule:
-    # anything later is dropped and the last one held); N: the newest command answering
-    # one of the last N samples is applied, late, rather than dropped.
-    command_window: int = 1
+    # The newest command answering one of the last N samples is applied at a tick, late if
+    # it does not answer the sample just before (counted late either way). The default
+    # (1000, the most) is plant_simulator's rule: the newest drive received is in force,
+    # however late (the bridge forwards none older than its command_timeout_s). 1: only
+    # a command answering the sample just sent is applied; a later one is dropped and
+    # the last one held, so a controller that falls behind integrates against a plant
+    # that does not get its commands.
+    command_window: int = MAX_COMMAND_WINDOW
     scaling: P.Scaling = field(default_factory=P.Scaling)
     faults: FaultInjection = field(default_factory=FaultInjection)
     record_ticks: bool = False        # keep per-tick (seq, on time, latency) for analysis
@@ -75,8 +82,9 @@ class TargetConfig:
             out.append(f'rate_hz must be in [1, 1e5] Hz, got {self.rate_hz}')
         if not 0 <= self.port <= 65535:
             out.append(f'port must be in [0, 65535], got {self.port}')
-        if not 1 <= self.command_window <= 1000:
-            out.append(f'command_window must be in [1, 1000] samples, got {self.command_window}')
+        if not 1 <= self.command_window <= MAX_COMMAND_WINDOW:
+            out.append(f'command_window must be in [1, {MAX_COMMAND_WINDOW}] samples, got '
+                       f'{self.command_window}')
         for name in ('host_timeout_s', 'heartbeat_period_s'):
             if not getattr(self, name) > 0.0:
                 out.append(f'{name} must be > 0')
@@ -412,10 +420,15 @@ def build_parser():
                    help='piezo volts applied when the host goes silent')
     p.add_argument('--host-timeout', type=float, default=0.2,
                    help='seconds without a host packet before going safe')
-    p.add_argument('--command-window', type=int, default=1,
+    p.add_argument('--command-window', type=int, default=MAX_COMMAND_WINDOW,
                    help='apply the newest command answering one of the last N samples '
-                        '(default 1: only the previous sample; later ones are dropped)')
+                        f'(default {MAX_COMMAND_WINDOW}: the newest received, as '
+                        'plant_simulator; 1: only one answering the previous sample, later '
+                        'ones dropped)')
     p.add_argument('--seed', type=int, default=0, help='sensor-noise seed of the plant')
+    p.add_argument('--internal-rate', type=float, default=PlantParams().internal_rate_hz,
+                   help="the plant model's internal integration rate in Hz (default 100 kHz; "
+                        "plant_simulator's internal_rate_hz)")
     p.add_argument('--drop', type=float, default=0.0, help='probability a sample is dropped')
     p.add_argument('--duplicate', type=float, default=0.0,
                    help='probability a sample is sent twice')
@@ -443,7 +456,7 @@ def config_from_args(args):
                        safe_voltage=args.safe_voltage, host_timeout_s=args.host_timeout,
                        command_window=args.command_window, faults=faults,
                        record_ticks=args.record_ticks)
-    return cfg, replace(PlantParams(), seed=args.seed)
+    return cfg, replace(PlantParams(), seed=args.seed, internal_rate_hz=args.internal_rate)
 
 
 def write_stats(path, emulator, counts):

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from .adaptive import AdaptiveInverseBoucWen, AdaptiveSettings, settings_for_plant
 from .compensator import InverseBoucWen
 from .pi import PIController, PIGains
 from .plant import Plant
@@ -18,15 +19,24 @@ MODES = ('open_loop', 'feedforward', 'pi', 'pi_feedforward')
 
 
 class LoopController:
-    """Drive voltage from reference, feedforward and feedback, for one of MODES."""
+    """Drive voltage from reference, feedforward and feedback, for one of MODES.
 
-    def __init__(self, gains=None, mode='pi_feedforward'):
+    ``adaptive`` (optional, an AdaptiveInverseBoucWen): the controller then makes the
+    feedforward itself when none is passed. Every step with a displacement reference
+    first feeds the estimator the measured piezo voltage (``v_piezo``; the last drive
+    when not given) and the feedback, then steps the compensator, in every mode but
+    open_loop, so its state is current when a feedforward mode is switched in.
+    """
+
+    def __init__(self, gains=None, mode='pi_feedforward', adaptive=None):
         if mode not in MODES:
             raise ValueError(f'mode must be one of {", ".join(MODES)}')
         self.pi = PIController(gains or PIGains())
         self.mode = mode
         self.drive = 0.0
         self._switching = False
+        self.adaptive = adaptive
+        self.feedforward = math.nan
 
     def set_mode(self, mode):
         """Switch mode bumplessly: the integral takes up the difference to the last drive."""
@@ -36,11 +46,20 @@ class LoopController:
             self._switching = True
         self.mode = mode
 
+    def start_from(self, drive):
+        """Join a running actuator: the next PI step outputs `drive` (V), not a step to it."""
+        self.drive = float(drive)
+        if self.mode in ('pi', 'pi_feedforward'):
+            self._switching = True
+
     def step(self, dt, ref_displacement=math.nan, ref_voltage=math.nan, feedforward=math.nan,
-             feedback=math.nan):
+             feedback=math.nan, v_piezo=math.nan):
         """Return the drive voltage (V) for this step; the inputs a mode needs must be finite."""
         g = self.pi.gains
         mode = self.mode
+        if self.adaptive is not None and mode != 'open_loop':
+            feedforward = self._adaptive_feedforward(dt, ref_displacement, feedforward,
+                                                     feedback, v_piezo)
         if mode == 'open_loop':
             u = _need(ref_voltage, 'voltage reference')
             u = min(max(u, g.u_min), g.u_max)
@@ -57,6 +76,16 @@ class LoopController:
             u = self.pi.step(e, dt, ff)
         self.drive = u
         return u
+
+    def _adaptive_feedforward(self, dt, ref, feedforward, feedback, v_piezo):
+        comp = self.adaptive
+        v = v_piezo if math.isfinite(v_piezo) else self.drive
+        if math.isfinite(feedback):
+            comp.observe(v, feedback, dt)
+        if math.isfinite(feedforward) or not math.isfinite(ref):
+            return feedforward
+        self.feedforward = comp.step(ref)
+        return self.feedforward
 
 
 def _need(value, what):
@@ -77,17 +106,29 @@ class RunRecord:
     strain_gauge: np.ndarray   # m
     laser: np.ndarray          # m
     x_flapper: np.ndarray      # m, true nozzle point
+    estimate: np.ndarray = None  # adaptive runs: (A, B, C) in use at each step, SI
 
 
 def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains=None,
-             compensator_params=None, duration=None):
+             compensator_params=None, duration=None, adaptive=None, plant_changes=()):
     """Run the loop in process, with the same step order the node graph uses.
 
     Step k: the plant's sample at t_k (strain gauge) and the reference at t_k give the
     drive, which the plant holds over [t_k, t_k+1).
+
+    ``adaptive`` (feedforward modes only): True, or AdaptiveSettings, runs the
+    compensator as an AdaptiveInverseBoucWen seeded with compensator_params (True:
+    settings_for_plant of the initial plant at rate_hz); it observes the plant's piezo voltage and
+    strain gauge at t_k before making the feedforward at t_k, and RunRecord.estimate
+    holds the (A, B, C) it used. ``plant_changes``: (t_s, PlantParams) pairs, each
+    applied with Plant.set_params at the first step with t_k >= t_s (a live change).
     """
+    if adaptive is not None and adaptive is not False:
+        return _simulate_adaptive(reference, rate_hz, mode, plant_params, gains,
+                                  compensator_params, duration, adaptive, plant_changes)
     plant = Plant(plant_params)
     p = plant.params
+    changes = sorted(plant_changes, key=lambda c: c[0])
     ctrl = LoopController(gains, mode)
     need_ff = mode in ('feedforward', 'pi_feedforward')
     comp = None
@@ -113,5 +154,44 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
             u = ctrl.step(dt_ctrl, ref_displacement=r, feedforward=ff,
                           feedback=out.strain_gauge)
         rows[k] = (t, r, ff, u, out.v_piezo, out.strain_gauge, out.laser, out.x_flapper)
+        while changes and t >= changes[0][0]:
+            plant.set_params(changes.pop(0)[1])
         out = plant.step(u, dt)
     return RunRecord(*(rows[:, i].copy() for i in range(8)))
+
+
+def _simulate_adaptive(reference, rate_hz, mode, plant_params, gains, compensator_params,
+                       duration, adaptive, plant_changes):
+    if mode not in ('feedforward', 'pi_feedforward'):
+        raise ValueError('adaptive needs a feedforward mode (feedforward or pi_feedforward)')
+    plant = Plant(plant_params)
+    p = plant.params
+    changes = sorted(plant_changes, key=lambda c: c[0])
+    settings = adaptive
+    if not isinstance(adaptive, AdaptiveSettings):
+        settings = settings_for_plant(p, rate_hz)
+    g = gains or PIGains()
+    comp = AdaptiveInverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
+                                  g.u_min, g.u_max, settings)
+    ctrl = LoopController(gains, mode, adaptive=comp)
+    dt = 1.0 / rate_hz
+    dt_ns = int(round(1e9 / rate_hz))
+    dt_ctrl = dt_ns * 1e-9
+    duration = reference.duration if duration is None else duration
+    n = int(round(duration * rate_hz)) + 1
+    rows = np.full((n, 8), np.nan)
+    est = np.empty((n, 3))
+    out = plant.output
+    for k in range(n):
+        t = k * dt_ns * 1e-9
+        r = float(reference.value(t))
+        u = ctrl.step(dt_ctrl, ref_displacement=r, feedback=out.strain_gauge,
+                      v_piezo=out.v_piezo)
+        q = comp.params
+        est[k] = (q.A, q.B, q.C)
+        rows[k] = (t, r, ctrl.feedforward, u, out.v_piezo, out.strain_gauge, out.laser,
+                   out.x_flapper)
+        while changes and t >= changes[0][0]:
+            plant.set_params(changes.pop(0)[1])
+        out = plant.step(u, dt)
+    return RunRecord(*(rows[:, i].copy() for i in range(8)), estimate=est)

@@ -14,6 +14,12 @@ Signal path per internal sub-step (docs/model.md has the choices and their sourc
 4. The nozzle point moves lever = d_f/d_p (Table 13) times the APA tip.
 5. Sensors: strain gauge on the APA (calibrated to flapper-point metres), laser on the
    flapper, each with its own sample rate, seeded Gaussian noise and quantisation.
+
+Beyond the thesis, both off by default (docs/beyond_thesis_plant.md): `rate_dependent`
+makes the Bouc-Wen A follow the input rate (core/rate_dependent.py, fitted to Table 15),
+and amplifier_mode 'auto' picks voltage or charge drive from the drive's dominant
+frequency (core/drive_select.py, Section 5.3) with a bumpless hand-over, which
+`Plant.set_amplifier` also offers to a selector outside the plant.
 """
 
 from dataclasses import dataclass, field, replace
@@ -24,8 +30,17 @@ from scipy.linalg import expm
 
 from . import design, thesis
 from .bouc_wen import BoucWenParams, h_step
+from .drive_select import DRIVE_MODES, DriveSelectParams, DriveSelector
+from .rate_dependent import RateDependentBoucWen, RateLaw
 
-AMPLIFIER_MODES = ('voltage', 'charge')
+AMPLIFIER_MODES = ('voltage', 'charge', 'auto')
+
+# Hand-over bound: one control step of hand-over may move the nozzle by no more than the
+# 0.1 um sensor noise (Section 3.7): 0.1 um / (d · coupling · lever) = 0.30 V.
+_HANDOVER_STEP_V = thesis.SENSOR_NOISE_M / (
+    thesis.BW_TABLE12['d']
+    * design.flapper_coupling(thesis.K_APA_N_PER_M, thesis.K_FLAPPER_N_PER_M)
+    * design.lever_ratio(thesis.FLAPPER_DF_M, thesis.FLAPPER_DP_M))
 
 
 @dataclass(frozen=True)
@@ -62,6 +77,14 @@ class PlantParams:
     strain_gauge_quantum_m: float = 1e-9
     laser_quantum_m: float = 1e-9
     seed: int = 0
+    # Beyond the thesis (docs/beyond_thesis_plant.md); the defaults change nothing.
+    # Rate-dependent Bouc-Wen: A follows the causal input rate (law fitted to Table 15).
+    rate_dependent: bool = False
+    rate_law: RateLaw = field(default_factory=RateLaw)
+    # amplifier_mode 'auto': the selector's settings (crossover 10 Hz, Section 5.3).
+    drive_select: DriveSelectParams = field(default_factory=DriveSelectParams)
+    # Largest stack-voltage change a hand-over may add per step() call.
+    max_handover_step_v: float = _HANDOVER_STEP_V
 
     @property
     def stroke_gain(self):
@@ -89,6 +112,16 @@ class PlantParams:
             out.append(f'amplifier_mode must be one of {", ".join(AMPLIFIER_MODES)}')
         if self.charge_hysteresis_factor > 1.0:
             out.append('charge_hysteresis_factor must be <= 1')
+        v = self.max_handover_step_v
+        if not (math.isfinite(v) and v > 0.0):
+            out.append('max_handover_step_v must be a positive finite number')
+        if self.rate_dependent:
+            if self.bouc_wen.n != 1.0:
+                out.append('rate_dependent needs bouc_wen n = 1')
+            elif not self.bouc_wen.problems():
+                out.extend(self.rate_law.problems(self.bouc_wen))
+        if self.amplifier_mode == 'auto':
+            out.extend(self.drive_select.problems())
         return out
 
 
@@ -147,6 +180,8 @@ class Plant:
         if bad:
             raise ValueError('plant parameters: ' + '; '.join(bad))
         self._cache = {}
+        self._rate = None
+        self.selector = None
         self.reset()
 
     def reset(self):
@@ -162,13 +197,29 @@ class Plant:
         self.h = 0.0          # Bouc-Wen state, m
         self.h_lp = 0.0       # charge mode: slow part of h the DC path still sees
         self.x = np.zeros(2)  # APA tip [m, m/s]
+        self._reset_extensions()
         self.output = self._sample()
+
+    def _reset_extensions(self):
+        p = self.params
+        # Opt-in paths (rate law, 'auto', set_amplifier) run a separate step loop, so the
+        # default plant's arithmetic is untouched.
+        self._extended = p.rate_dependent or p.amplifier_mode == 'auto'
+        self._rate = RateDependentBoucWen(p.bouc_wen, p.rate_law) if p.rate_dependent else None
+        self.selector = DriveSelector(p.drive_select) if p.amplifier_mode == 'auto' else None
+        self.drive_mode = self.selector.mode if self.selector else p.amplifier_mode
+        self.e = 0.0          # stack voltage minus amplifier output (charge drive), V
+        self.handover_active = False
+        self.handover_count = 0
+        self.handover_max_step_v = 0.0
+        self.last_handover_t = math.nan
 
     def set_params(self, params):
         """Apply new settings live, keeping the physical state (no jump in position)."""
         bad = params.problems()
         if bad:
             raise ValueError('plant parameters: ' + '; '.join(bad))
+        old = self.params
         rates_changed = (params.strain_gauge_rate_hz != self.params.strain_gauge_rate_hz
                          or params.laser_rate_hz != self.params.laser_rate_hz)
         self.params = params
@@ -179,6 +230,92 @@ class Plant:
             self.laser.period = 1.0 / params.laser_rate_hz if params.laser_rate_hz > 0 else 0.0
         self.strain_gauge.noise = params.strain_gauge_noise_m
         self.laser.noise = params.laser_noise_m
+        self._apply_extensions(old)
+
+    def _apply_extensions(self, old):
+        p = self.params
+        if (p.rate_dependent, p.rate_law, p.bouc_wen) != (old.rate_dependent, old.rate_law,
+                                                          old.bouc_wen):
+            est = self._rate.estimator if self._rate else None
+            self._rate = (RateDependentBoucWen(p.bouc_wen, p.rate_law)
+                          if p.rate_dependent else None)
+            if self._rate and est:
+                # Keep the rate history: a live change must not reset the loop width.
+                self._rate.estimator.travel, self._rate.estimator.time = est.travel, est.time
+                self._rate.update(0.0, 0.0)
+        if p.rate_dependent or p.amplifier_mode == 'auto':
+            self._enter_extended()
+        if p.amplifier_mode == 'auto':
+            if self.selector is None or p.drive_select != old.drive_select:
+                self.selector = DriveSelector(p.drive_select)
+                self.selector.reset(self.drive_mode)
+        else:
+            self.selector = None
+            if p.amplifier_mode != old.amplifier_mode:
+                if self._extended:
+                    self._hand_over(p.amplifier_mode)
+                else:
+                    self.drive_mode = p.amplifier_mode
+
+    def _enter_extended(self):
+        if not self._extended:
+            # Take over the charge path's stack-voltage offset so nothing jumps.
+            self.e = self._offset_of_state()
+            self._extended = True
+
+    def _offset_of_state(self):
+        p = self.params
+        if self.drive_mode != 'charge':
+            return 0.0
+        return (1.0 - p.charge_hysteresis_factor) * (self.h - self.h_lp) / p.bouc_wen.d
+
+    def _hand_over(self, mode):
+        if mode != self.drive_mode:
+            self.drive_mode = mode
+            self.handover_active = True
+            self.handover_count += 1
+            self.last_handover_t = self.t
+
+    def set_amplifier(self, mode):
+        """Switch to 'voltage' or 'charge' drive at the next step, without a jump.
+
+        For a selector outside the plant (e.g. one that sees the reference). The stack
+        voltage then slews from its present value to the new drive's, by at most
+        max_handover_step_v per step() call. With amplifier_mode 'auto' the plant's own
+        selector decides, and this refuses.
+        """
+        if mode not in DRIVE_MODES:
+            raise ValueError(f'mode must be one of {", ".join(DRIVE_MODES)}')
+        if self.params.amplifier_mode == 'auto':
+            raise ValueError("amplifier_mode is 'auto': the plant's selector chooses the drive")
+        self._enter_extended()
+        self._hand_over(mode)
+
+    @property
+    def v_stack(self):
+        """Voltage across the stack (V).
+
+        The amplifier output, plus in charge drive the part of the hysteresis the charge
+        source takes up (to first order (h − h_eff)/d).
+        """
+        if self._extended:
+            return self.v + self.e
+        return self.v + self._offset_of_state()
+
+    @property
+    def drive_f_hz(self):
+        """The selector's dominant-frequency estimate (Hz), nan without 'auto'."""
+        return self.selector.f_hz if self.selector else math.nan
+
+    @property
+    def rate_f_eq_hz(self):
+        """The rate law's equivalent frequency (Hz), nan when the law is off."""
+        return self._rate.f_eq if self._rate else math.nan
+
+    @property
+    def bouc_wen_now(self):
+        """The Bouc-Wen parameters in force for the next step."""
+        return self._rate.params if self._rate else self.params.bouc_wen
 
     def _coefficients(self, dt):
         key = dt
@@ -199,6 +336,8 @@ class Plant:
         """Apply the piezo-voltage command (V) for dt seconds; return the PlantOutput."""
         if not math.isfinite(command):
             raise ValueError('non-finite drive command refused')
+        if self._extended:
+            return self._step_extended(command, dt)
         p = self.params
         n, ds, p00, p01, p10, p11, g0, g1, a_bw, slew, a_lp = self._coefficients(dt)
         target = min(max(command, p.v_min), p.v_max)
@@ -228,6 +367,61 @@ class Plant:
             x0, x1 = p00 * x0 + p01 * x1 + g0 * u, p10 * x0 + p11 * x1 + g1 * u
         self.v, self.h, self.h_lp = v, h, h_lp
         self.x[0], self.x[1] = x0, x1
+        self.t += dt
+        self.output = self._sample()
+        return self.output
+
+    def _step_extended(self, command, dt):
+        p = self.params
+        n, ds, p00, p01, p10, p11, g0, g1, a_bw, slew, a_lp = self._coefficients(dt)
+        target = min(max(command, p.v_min), p.v_max)
+        if self.selector is not None:
+            # The plant sees only its drive, so the selector runs on it (causal).
+            self._hand_over(self.selector.update(target, dt))
+        bw = self._rate.params if self._rate else p.bouc_wen
+        d = bw.d
+        charge = self.drive_mode == 'charge'
+        kappa = p.charge_hysteresis_factor
+        gain = p.coupling
+        v, h, h_lp, e = self.v, self.h, self.h_lp, self.e
+        e_start = e
+        handing = self.handover_active
+        lim = p.max_handover_step_v / n
+        caught_up = True
+        travel = 0.0
+        x0, x1 = float(self.x[0]), float(self.x[1])
+        for _ in range(n):
+            dv = (target - v) * a_bw
+            if dv > slew:
+                dv = slew
+            elif dv < -slew:
+                dv = -slew
+            if dv != 0.0:
+                h = h_step(bw, h, dv)
+                v += dv
+                travel += abs(dv)
+            if charge:
+                h_lp += (h - h_lp) * a_lp
+                e_target = (1.0 - kappa) * (h - h_lp) / d
+            else:
+                h_lp = h
+                e_target = 0.0
+            if handing:
+                # Slew the stack-voltage offset to the new drive's value: no jump.
+                de = e_target - e
+                caught_up = -lim <= de <= lim
+                e += min(max(de, -lim), lim)
+            else:
+                e = e_target
+            u = gain * (d * (v + e) - h)
+            x0, x1 = p00 * x0 + p01 * x1 + g0 * u, p10 * x0 + p11 * x1 + g1 * u
+        if handing:
+            self.handover_max_step_v = max(self.handover_max_step_v, abs(e - e_start))
+            self.handover_active = not caught_up
+        self.v, self.h, self.h_lp, self.e = v, h, h_lp, e
+        self.x[0], self.x[1] = x0, x1
+        if self._rate is not None:
+            self._rate.update(travel, dt)
         self.t += dt
         self.output = self._sample()
         return self.output

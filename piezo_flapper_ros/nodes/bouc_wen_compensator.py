@@ -4,22 +4,38 @@ Subscribes `reference` (position, m), publishes `feedforward` stamped like the r
 position = the displacement it inverted (m), effort = the voltage (V). The model's state
 carries over a live parameter change, so retuning A, B, C or d does not jump the output;
 a change that breaks invertibility (d > 2AB/(B+C)) is refused with that reason.
+
+Adaptive mode (`adaptive: true`, beyond the thesis, Section 5.3): the node also subscribes
+`measurement` and re-identifies A, B, C online by recursive least squares from the
+measured displacement and piezo voltage (core/adaptive.py), invertibility enforced at
+every update; it publishes each new estimate on `compensator_estimate`. The feedforward
+for the reference stamped t_j uses exactly the measurements up to the reference
+`adaptive_delay_steps` before it, whatever order the topics arrive in, so adaptive runs
+stay bit-identical composed or as processes. The bouc_wen_* parameters are the seed:
+setting them seeds the estimate, `adaptive_frozen` holds it, a change of
+`adaptive_reset_epoch` returns it to the seed.
 """
 
 
+from collections import deque
+from dataclasses import replace
 import math
 
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
-                     MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, stamp_to_ns)
+                     MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param, ParameterSet, run_node,
+                     stamp_to_ns)
 from .plant_simulator import MODEL_SPECS
+from ..core.adaptive import AdaptiveInverseBoucWen, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
 from ..core.compensator import InverseBoucWen
 from ..core.plant import PlantParams
 
 _P = PlantParams()
+# Noise and lag of the default plant at the default 10 kHz lockstep rate.
+_AS = settings_for_plant(_P, 10000.0)
 _MODEL = {s.name: s for s in MODEL_SPECS}
 
 SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen_d',
@@ -27,12 +43,46 @@ SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen
     Param('stroke_gain', _P.stroke_gain, 'Flapper-point metres per metre of free stroke '
           '(coupling x lever)', 'm/m', 'Section 3.5.2 x Table 13: 0.685 x 0.8', min=1e-3,
           max=10.0),
+    # Beyond the thesis (issue 10): online re-identification of A, B, C.
+    Param('adaptive', False, 'Re-identify A, B, C online from the measurement (recursive '
+          'least squares; the bouc_wen_* parameters are the seed)', '', 'core/adaptive.py'),
+    Param('adaptive_frozen', False, 'Hold the adaptive estimate where it is', '', ''),
+    Param('adaptive_reset_epoch', 0, 'Change this to return the estimate to the seed', '', '',
+          min=0, max=2**31 - 1),
+    Param('adaptive_feedback', 'strain_gauge', 'Measurement the estimator reads', '',
+          'the PI feedback, Section 3.6', choices=('strain_gauge', 'laser')),
+    Param('adaptive_margin', _AS.margin, 'Invertibility margin kept at every update: '
+          'd - 2AB/(B+C) >= margin*d', '1', 'core/adaptive.py', min=1e-3, max=0.9),
+    Param('adaptive_block_v', _AS.block_v, 'Net voltage travel that closes one regression '
+          'row (the excitation check)', 'V', 'core/adaptive.py', min=0.01, max=170.0),
+    Param('adaptive_memory_v', _AS.memory_v, 'Net voltage travel over which old rows fade '
+          'to 1/e (forgetting)', 'V', 'one 0-150 V stroke, core/adaptive.py', min=1.0,
+          max=1e6),
+    Param('adaptive_noise_m', _AS.noise_m, 'Noise of the measured stroke, 1 sigma (row '
+          'weighting)', 'm', 'strain-gauge noise / stroke_gain, Section 3.7', min=1e-12,
+          max=1e-5),
+    Param('adaptive_lag_s', _AS.lag_s, 'Delay of the sampled displacement behind the '
+          'sampled voltage, compensated in the rows', 's',
+          'mode 2 zeta/omega_n less the amplifier lead, at 10 kHz, core/adaptive.py',
+          min=0.0, max=0.01),
+    Param('adaptive_delay_steps', 2, 'The feedforward for step j uses the measurements up to '
+          'step j minus this (>= the reference lookahead keeps the pipeline full)', '',
+          'reference_generator.lookahead_steps', min=0, max=100, read_only=True),
 ]
+
+_SETTING_NAMES = {'adaptive_margin': 'margin', 'adaptive_block_v': 'block_v',
+                  'adaptive_memory_v': 'memory_v', 'adaptive_noise_m': 'noise_m',
+                  'adaptive_lag_s': 'lag_s'}
+_BW_NAMES = ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen_d', 'bouc_wen_n')
 
 
 def compensator_params(values):
     return BoucWenParams(values['bouc_wen_A'], values['bouc_wen_B'], values['bouc_wen_C'],
                          values['bouc_wen_d'], values['bouc_wen_n'])
+
+
+def adaptive_settings(values):
+    return replace(_AS, **{field: values[name] for name, field in _SETTING_NAMES.items()})
 
 
 class BoucWenCompensator(Node):
@@ -41,24 +91,112 @@ class BoucWenCompensator(Node):
         super().__init__('bouc_wen_compensator', **kwargs)
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
         v = self.params.values
-        self.inverse = InverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
-                                      v['v_max'])
+        self.inverse = self._make_inverse(v)
         self.last_ns = None
         self.sent = {}          # stamp ns -> feedforward message, the last few
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'feedforward')
+        # Adaptive mode: measurements wait here until a feedforward may use them.
+        self.meas = {}          # stamp ns -> (piezo V, displacement m)
+        self.observed_ns = None
+        self.ref_stamps = deque(maxlen=v['adaptive_delay_steps'] + 1)
+        self.waiting = []       # (stamp ns, displacement m) references held for their data
+        self.estimate_pub = self.create_publisher(JointState, 'compensator_estimate', 10)
         lockstep_subscription(self, JointState, 'reference', self._on_reference)
+        # Only an adaptive compensator needs the measurement: the fixed one costs the
+        # lockstep loop no extra delivery per step.
+        self.meas_sub = None
+        if v['adaptive']:
+            self._subscribe_measurement()
+
+    def _subscribe_measurement(self):
+        if self.meas_sub is None:
+            self.meas_sub = lockstep_subscription(self, JointState, 'measurement',
+                                                  self._on_measurement)
+
+    def _make_inverse(self, v):
+        if v['adaptive']:
+            inv = AdaptiveInverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
+                                         v['v_max'], adaptive_settings(v))
+            inv.freeze(v['adaptive_frozen'])
+            return inv
+        return InverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
+                              v['v_max'])
 
     def _validate(self, merged):
         if merged['v_min'] >= merged['v_max']:
             return f'v_min must be below v_max (got {merged["v_min"]} >= {merged["v_max"]})'
+        if merged['adaptive'] and merged['bouc_wen_n'] != 1.0:
+            return 'adaptive needs bouc_wen_n = 1 (the update is linear in A, B, C only then)'
+        bad = adaptive_settings(merged).problems()
+        if bad:
+            return '; '.join(bad)
         return compensator_params(merged).invertibility_problem()
 
     def _apply(self, changed):
         v = self.params.values
-        self.inverse.set_params(compensator_params(v))
-        self.inverse.stroke_gain = v['stroke_gain']
-        self.inverse.v_min, self.inverse.v_max = v['v_min'], v['v_max']
+        inv = self.inverse
+        adaptive = isinstance(inv, AdaptiveInverseBoucWen)
+        if v['adaptive'] != adaptive:
+            # Switched live: the new compensator takes over the old one's state (v, h).
+            new = self._make_inverse(v)
+            new.reset(inv.v, inv.h)
+            if v['adaptive']:
+                self._subscribe_measurement()
+            self.inverse = inv = new
+            self._report_estimate(self.observed_ns)
+        elif adaptive:
+            if any(n in changed for n in _BW_NAMES):
+                inv.seed_estimate(compensator_params(v))
+            if 'adaptive_reset_epoch' in changed:
+                inv.reset_estimate()
+            if 'adaptive_reset_epoch' in changed or any(n in changed for n in _BW_NAMES):
+                self._report_estimate(self.observed_ns)
+            if 'adaptive_frozen' in changed:
+                inv.freeze(v['adaptive_frozen'])
+            if any(n in changed for n in _SETTING_NAMES):
+                inv.estimator.set_settings(adaptive_settings(v))
+                inv.set_params(inv.estimator.params)
+        else:
+            inv.set_params(compensator_params(v))
+        inv.stroke_gain = v['stroke_gain']
+        inv.v_min, inv.v_max = v['v_min'], v['v_max']
+
+    @property
+    def adaptive(self):
+        return isinstance(self.inverse, AdaptiveInverseBoucWen)
+
+    def _on_measurement(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if self.observed_ns is not None and t_ns <= self.observed_ns or t_ns in self.meas:
+            return      # a re-sent step, or one already used
+        name = self.params['adaptive_feedback']
+        y = self.guard.value(entry(msg, name, 'position'), MAX_DISPLACEMENT_M, 'measurement')
+        v = self.guard.value(entry(msg, name, 'effort'), MAX_VOLTAGE_V, 'measurement')
+        if not (math.isfinite(y) and math.isfinite(v)):
+            return
+        self.meas[t_ns] = (v, y)
+        if len(self.meas) > 10000:      # not adaptive, or no reference: keep it bounded
+            del self.meas[min(self.meas)]
+        self._serve_waiting()
+
+    def _observe_until(self, t_ns):
+        """Feed the estimator every held measurement stamped at or before t_ns, in order."""
+        for k in sorted(m for m in self.meas if m <= t_ns):
+            v, y = self.meas.pop(k)
+            if self.adaptive:
+                dt = (k - self.observed_ns) * 1e-9 if self.observed_ns is not None else None
+                if self.inverse.observe(v, y, dt):
+                    self._report_estimate(k)
+            self.observed_ns = k
+
+    def _report_estimate(self, t_ns):
+        if not self.adaptive or t_ns is None:
+            return
+        p = self.inverse.estimator.params
+        self.estimate_pub.publish(joint_state(
+            t_ns, ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen_d'),
+            (p.A, p.B, p.C, p.d)))
 
     def _on_reference(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
@@ -78,8 +216,28 @@ class BoucWenCompensator(Node):
         y = self.guard.value(disp, MAX_DISPLACEMENT_M, 'reference')
         if not math.isfinite(y):
             return      # refused whole; the real reference for this step still counts
-        v = self.inverse.step(y)
         self.last_ns = t_ns
+        self.ref_stamps.append(t_ns)
+        # The measurement this step's feedforward may use up to (none for the first).
+        need = self.ref_stamps[0] if len(self.ref_stamps) == self.ref_stamps.maxlen else None
+        self.waiting.append((t_ns, y, need))
+        self._serve_waiting()
+
+    def _serve_waiting(self):
+        while self.waiting:
+            t_ns, y, need = self.waiting[0]
+            if self.adaptive and need is not None:
+                have = max(self.meas, default=self.observed_ns)
+                if have is None or have < need:
+                    return      # its data is not here yet
+                self._observe_until(need)
+            elif not self.adaptive and self.meas:
+                self.meas.clear()
+            self.waiting.pop(0)
+            self._send(t_ns, y)
+
+    def _send(self, t_ns, y):
+        v = self.inverse.step(y)
         msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
         self.sent[t_ns] = msg
         if len(self.sent) > 16:       # more than any lookahead: the oldest can go

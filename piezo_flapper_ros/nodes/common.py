@@ -243,22 +243,44 @@ def make_executor(context=None):
 
 
 def run_node(node_cls, args=None):
-    """Run a node as main(): init, spin, shut down cleanly on Ctrl-C or SIGTERM."""
+    """Run a node as main(): init, spin, shut down cleanly on Ctrl-C or SIGTERM.
+
+    Its --params-file files are checked first (nodes/params_file.py): a missing or
+    unparsable file, or a key, type, range or choice the node does not declare, ends the
+    process before it spins with one line on stderr and exit status 2 (docs/faults.md).
+    """
+    import sys
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
-    rclpy.init(args=args)
+    from .params_file import Check, ParamsFileError
+    label = node_cls.__module__.rsplit('.', 1)[-1]
+    if label == '__main__':     # python -m piezo_flapper_ros.nodes.<node>
+        import os
+        label = os.path.splitext(os.path.basename(sys.argv[0]))[0]
+    try:
+        check = Check(sys.argv if args is None else args)
+        rclpy.init(args=args)
+    except ParamsFileError as e:
+        print(f'{label}: {e}', file=sys.stderr)
+        sys.exit(2)
+    except Exception as e:   # noqa: BLE001 - rcl refused the arguments: one line too
+        print(f'{label}: {str(e).splitlines()[0]}', file=sys.stderr)
+        sys.exit(2)
     node = None
     try:
-        node = node_cls()
+        with check.constructing():
+            node = node_cls()
+        check.finish(node)
         executor = make_executor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as e:
+    except (ValueError, ParameterException) as e:
         # A bad parameter file or --ros-args value: one line, no traceback.
-        import sys
-        print(f'{node_cls.__name__}: {e}', file=sys.stderr)
+        text = str(e) if isinstance(e, ParamsFileError) else f'{node_cls.__name__}: {e}'
+        print(' '.join(text.split()), file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)
     finally:

@@ -38,6 +38,12 @@ from ..bridge.target import set_realtime_priority
 from ..core import thesis
 
 BACKENDS = ('udp', 'nidaqmx')
+# The default e-stop window: Table 5's +-15 um stroke plus the 10 % overshoot Table 7
+# allows a loop that meets the spec, i.e. +-16.5 um. A 0-15 um run (Table 16) uses the
+# whole + half of the stroke and its PI tracking error and laser noise take the laser to
+# ~15.1 um (core loop at 500 Hz): inside, with 1.4 um to spare; a loop that overshoots
+# the full stroke by more than Table 7 allows is stopped.
+ESTOP_WINDOW_M = thesis.SPEC_STROKE_M * (1.0 + thesis.SPEC_OVERSHOOT_PERCENT / 100.0)
 _MEAS_NAMES = ('strain_gauge', 'laser')
 _S = P.Scaling()
 
@@ -75,10 +81,10 @@ SPECS = [
           min=1.0, max=thesis.AMP_SLEW_V_PER_S),
     Param('estop_signal', 'laser', 'Displacement the emergency stop watches', '',
           'Section 3.6: the laser sees the flapper', choices=('laser', 'strain_gauge')),
-    Param('estop_min_m', -thesis.SPEC_STROKE_M, 'Lowest flapper displacement allowed', 'm',
-          'Table 5: +-15 um stroke', min=-1e-3, max=1e-3),
-    Param('estop_max_m', thesis.SPEC_STROKE_M, 'Highest flapper displacement allowed', 'm',
-          'Table 5: +-15 um stroke', min=-1e-3, max=1e-3),
+    Param('estop_min_m', -ESTOP_WINDOW_M, 'Lowest flapper displacement allowed', 'm',
+          'Table 5: +-15 um stroke, + Table 7: 10 % overshoot', min=-1e-3, max=1e-3),
+    Param('estop_max_m', ESTOP_WINDOW_M, 'Highest flapper displacement allowed', 'm',
+          'Table 5: +-15 um stroke, + Table 7: 10 % overshoot', min=-1e-3, max=1e-3),
     Param('estop_samples', 3, 'Consecutive samples outside the window that latch the stop '
           '(1: the first one)', '', 'a single noisy laser sample must not trip it', min=1,
           max=1000),
@@ -120,6 +126,15 @@ class BackendUnavailable(ValueError):
 
 # --------------------------------------------------------------------------- safety
 
+# Over the first START_GRACE_S of a stream, the watchdog and the staleness limit are this
+# long instead of command_timeout_s: a cold graph's first round trips are slow (its
+# nodes' first messages: the first drive came 50-160 ms after the first sample on this
+# machine at 500 Hz, and the controller then lags by tens of ms for a while), and a
+# watchdog that fired then would override, with safe commands, the very drives the
+# controller is catching up with, while its PI winds up. The stack is at rest then.
+START_GRACE_S = 1.0
+
+
 class SafetyGate:
     """Decide, per sample and per drive, what may reach the amplifier (no ROS, no I/O).
 
@@ -129,7 +144,8 @@ class SafetyGate:
     never steps faster than the limit, whatever the controller sends or how many of its
     commands were late. Time is counted in samples (the target's clock): the watchdog
     fires at the first sample more than command_timeout_s after the newest sample a
-    drive answered, and a drive answering a sample older than that is not fresh.
+    drive answered, and a drive answering a sample older than that is not fresh; both
+    limits are START_GRACE_S over the first START_GRACE_S of a stream.
     """
 
     def __init__(self, v_min, v_max, slew_v_per_s, safe_voltage, command_timeout_s,
@@ -140,7 +156,8 @@ class SafetyGate:
         self.applied = self.safe_voltage
         self.last = self.safe_voltage
         self.newest = None           # newest sample seen
-        self.fresh = None            # newest sample a drive answered (or the stream start)
+        self.fresh = None            # newest sample a drive answered
+        self.begin = None            # the stream's first sample
         self.estop = ''              # reason, while latched
         self.watchdog = False
         self.fired = {}              # 'watchdog' / 'estop' -> sample index it last fired at
@@ -157,16 +174,19 @@ class SafetyGate:
         self.safe_voltage = min(max(safe_voltage, self.lo), self.hi)
         self.command_timeout_s = command_timeout_s
         self.timeout_samples = max(1, int(round(command_timeout_s / self.period_s)))
+        self.grace_samples = max(self.timeout_samples,
+                                 int(round(START_GRACE_S / self.period_s)))
         self.estop_min = estop_min_m
         self.estop_max = estop_max_m
         self.estop_samples = int(estop_samples)
 
     def start(self, seq, applied_v):
-        """Begin a stream at sample seq with this AO in force; the watchdog counts from it."""
+        """Begin a stream at sample seq with this AO in force (watchdog: START_GRACE_S)."""
         self.fired = {}
         self._applied(applied_v)
         self.last = self.applied
-        self.newest = self.fresh = seq
+        self.newest = self.begin = seq
+        self.fresh = None
         self.watchdog = False
 
     def _applied(self, applied_v):
@@ -213,15 +233,22 @@ class SafetyGate:
                 self.estop = (f'emergency stop: displacement {displacement_m * 1e6:.3f} um '
                               f'outside [{self.estop_min * 1e6:.3f}, '
                               f'{self.estop_max * 1e6:.3f}] um')
-        if self.fresh is not None and not self.watchdog \
-                and seq - self.fresh > self.timeout_samples:
+        since = self.fresh if self.fresh is not None else self.begin
+        silent = since is not None and seq - since > self._limit(seq)
+        if silent and not self.watchdog:
             self.watchdog = True
             self.counts['timeouts'] += 1
             self.fired['watchdog'] = seq
-            self.fired['watchdog_answered'] = self.fresh
+            if self.fresh is not None:
+                self.fired['watchdog_answered'] = self.fresh
         if self.estop or self.watchdog:
             return self._let_through(self.safe_voltage)
         return None
+
+    def _limit(self, seq):
+        """Return how many samples a drive may lag (command_timeout_s; early: the grace)."""
+        early = self.begin is not None and seq - self.begin <= self.grace_samples
+        return self.grace_samples if early else self.timeout_samples
 
     def on_drive(self, seq, value):
         """Return what may be sent for the controller's drive answering sample seq, or None.
@@ -233,7 +260,7 @@ class SafetyGate:
         if not math.isfinite(value):
             self.counts['rejected_commands'] += 1
             return None
-        if self.newest is not None and self.newest - seq > self.timeout_samples:
+        if self.newest is not None and self.newest - seq > self._limit(self.newest):
             self.counts['stale_commands'] += 1
             return None
         self.fresh = seq if self.fresh is None else max(self.fresh, seq)
@@ -469,7 +496,10 @@ class HardwareBridge(Node):
         self.lock = threading.Lock()
         self.gate = gate_from(self.params.values, self.dt_ns * 1e-9)
         self.samples = P.SequenceTracker()
-        self.counts = {'steps': 0, 'late_commands': 0, 'on_time_commands': 0,
+        # Keys as plant_simulator's where they mean the same: `steps` target periods
+        # stepped in the streams, `samples` published, `in_time_commands` +
+        # `late_commands` = samples judged (all but each stream's first).
+        self.counts = {'steps': 0, 'samples': 0, 'late_commands': 0, 'in_time_commands': 0,
                        'drives': 0, 'unmatched_commands': 0, 'lost_samples': 0,
                        'duplicated_samples': 0, 'reordered_samples': 0, 'stale_samples': 0,
                        'late_samples': 0, 'bad_packets': 0, 'crc_errors': 0, 'target_losses': 0,
@@ -490,6 +520,8 @@ class HardwareBridge(Node):
         self.answered_seq = None
         self.min_transit_ns = None
         self.finished = False
+        self._steps_before = 0       # periods stepped in the streams before this one
+        self._drive_range = (math.inf, -math.inf)   # extremes of the drives let through
         self._fault_shown = ''
         self._reset_pending = False
         self.meas_pub = lockstep_publisher(self, JointState, 'measurement')
@@ -651,11 +683,13 @@ class HardwareBridge(Node):
             if self.first_stamp_ns is None:
                 self.first_stamp_ns = stamp
             laser, sg, v_piezo = self.scaling.signals_from_ai(s.ai)
-            self.counts['steps'] += 1
+            index = P.seq_diff(s.seq, base_seq)     # samples since the stream start
+            self.counts['samples'] += 1
+            self.counts['steps'] = self._steps_before + index
             if s.flags & P.FLAG_LATE:
                 self.counts['late_commands'] += 1
             elif not s.flags & P.FLAG_STREAM_START:
-                self.counts['on_time_commands'] += 1
+                self.counts['in_time_commands'] += 1
             if s.latency_ns > 0:
                 self.latencies.append(s.latency_ns)    # a newly applied command
             transit = rx_ns - s.t_ns
@@ -666,10 +700,10 @@ class HardwareBridge(Node):
             if extra > self.dt_ns:
                 self.counts['late_samples'] += 1
             shown = laser if self.params['estop_signal'] == 'laser' else sg
-            index = P.seq_diff(s.seq, base_seq)     # samples since the stream start
             safe = self.gate.on_sample(index, shown, self.scaling.piezo_from_ao(s.ao[0]))
             if safe is not None:
                 to_send = (s.seq, self.scaling.ao_from_piezo(safe))
+                self._note_drive(safe)
             fault = self.gate.fault
             self.last_seq = s.seq
             self.last_stamp_ns = stamp
@@ -696,6 +730,7 @@ class HardwareBridge(Node):
         start = now_ns if last is None else \
             last + self.dt_ns * max(1, -(-(now_ns - last) // self.dt_ns))
         self.stream = (s.seq, start)
+        self._steps_before = self.counts['steps']
         self.samples.reset()
         self.min_transit_ns = None
         self.answered_seq = None
@@ -740,11 +775,15 @@ class HardwareBridge(Node):
             if u is None:
                 return
             self.answered_seq = seq
+            self._note_drive(u)
             fault = self.gate.fault
         self.link.send_command(seq, self.scaling.ao_from_piezo(u))
         if fault != self._fault_shown:
             self._fault_shown = fault
             self._publish_diagnostics()
+
+    def _note_drive(self, v):
+        self._drive_range = (min(self._drive_range[0], v), max(self._drive_range[1], v))
 
     # -- diagnostics ------------------------------------------------------------------
     def _publish_diagnostics(self):
@@ -757,6 +796,7 @@ class HardwareBridge(Node):
             target = dict(self.target)
             lost = self.target_lost
             drive_v = self.gate.last
+            drive_range = self._drive_range
             estop = self.gate.estop
             watchdog = self.gate.watchdog
             base = self.stream[1] if self.stream is not None else None
@@ -776,8 +816,14 @@ class HardwareBridge(Node):
             st.level = DiagnosticStatus.OK
         st.message = '; '.join(faults) or 'ok'
         values = [(k, v) for k, v in counts.items()]
+        # Grid points the target's loop skipped (it does not integrate them: its time is
+        # its tick count), from its last heartbeat.
+        values += [('missed_ticks', target.get('overruns', 0)),
+                   ('control_rate_hz', repr(float(self.rate)))]
         values += [('estop', estop or 'clear'), ('watchdog', str(watchdog).lower()),
-                   ('drive_v', repr(float(drive_v)))]
+                   ('drive_v', repr(float(drive_v))),
+                   ('drive_min_v', repr(float(drive_range[0]))),
+                   ('drive_max_v', repr(float(drive_range[1])))]
         values += [(f'{k}_stamp_ns', v) for k, v in sorted(fired.items())]
         for name, data in (('latency', lat), ('transit_jitter', tr)):
             qs = np.percentile(data, (50, 90, 99, 100)) * 1e-9 if data.size else [math.nan] * 4

@@ -2,26 +2,42 @@
 
 Lockstep (simulated time): publish /clock and `measurement` for step k, wait for the
 `drive` stamped t_k, integrate to t_k+1, repeat. Nothing depends on machine load, so the
-same seed gives the same bag in one process or many. Real time: the same step on a wall
+same seed gives the same bag in one process or many. A lockstep watchdog guards the
+stall: no drive for the current step within `lockstep_watchdog_s` of wall time raises a
+'command timeout' fault (diagnostics ERROR, `timeouts` counted, logged once) and the plant
+steps on its own at `safe_voltage`, one control step per 10 ms wall poll (`safe_steps`),
+so simulated time goes on and the bag shows the stack discharging; the first drive
+answering any sample published in the fault clears it and lockstep resumes. Without a
+fault none of this touches the run. Real time: the same step on a wall
 timer; a command that has not arrived by the next tick is counted as late and the last
 one is held (the count is published on `diagnostics`).
 """
 
+import collections
 from dataclasses import fields, replace
 import math
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
 from rclpy.node import Node
+from rclpy.timer import TimerInfo
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .common import (entry, joint_state, lockstep_publisher, lockstep_subscription,
                      ns_to_stamp, Param, ParameterSet, run_node, stamp_to_ns)
 from ..core.bouc_wen import BoucWenParams
+from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
+from ..core.rate_dependent import RateLaw
 
 _D = PlantParams()
 _BW = BoucWenParams()
+_RL = _D.rate_law
+_DS = _D.drive_select
+# Nested settings, flattened into parameters as <prefix>_<field>.
+_NESTED = {'rate_law': RateLaw, 'drive_select': DriveSelectParams}
 
 # Plant model parameters: names are PlantParams fields (bouc_wen_* for the hysteresis).
 MODEL_SPECS = [
@@ -44,7 +60,8 @@ MODEL_SPECS = [
           min=1e-3, max=1.0),
     Param('lever', _D.lever, 'Nozzle-point displacement per APA-tip displacement, d_f/d_p', '1',
           'Table 13: 3.6/4.5', min=1e-3, max=10.0),
-    Param('amplifier_mode', _D.amplifier_mode, 'Amplifier driving the stack', '',
+    Param('amplifier_mode', _D.amplifier_mode, 'Amplifier driving the stack (auto: '
+          'chosen from the drive frequency, docs/beyond_thesis_plant.md)', '',
           'Section 3.6 (LA75C voltage) / Section 4.3 (charge)', choices=AMPLIFIER_MODES),
     Param('v_min', _D.v_min, 'Lowest amplifier output (piezo) voltage', 'V',
           'Section 3.6: -20 V', min=-20.0, max=150.0),
@@ -77,11 +94,35 @@ MODEL_SPECS = [
           'Table 6: 1 nm resolution', min=0.0, max=1e-6),
     Param('seed', _D.seed, 'Seed of the sensor noise (runs are reproducible)', '', '',
           min=0, max=2**31 - 1, read_only=True),
+    # Beyond the thesis (issue 10, docs/beyond_thesis_plant.md); the defaults change nothing.
+    Param('rate_dependent', _D.rate_dependent, 'Bouc-Wen A follows the input rate (the '
+          "hysteresis growth of Table 15), else Table 12's fixed set", '',
+          'docs/beyond_thesis_plant.md'),
+    Param('rate_law_hys_ref_percent', _RL.hys_ref_percent, 'Rate law: open-loop 0-150 V '
+          'hysteresis at 1 Hz', '%', 'least squares on Table 15', min=0.1, max=50.0),
+    Param('rate_law_slope_percent_per_decade', _RL.slope_percent_per_decade,
+          'Rate law: hysteresis growth per decade of frequency', '%/decade',
+          'least squares on Table 15', min=-20.0, max=20.0),
+    Param('drive_select_crossover_hz', _DS.crossover_hz, "amplifier_mode 'auto': voltage "
+          'drive below, charge drive above this dominant drive frequency', 'Hz',
+          'Section 5.3: 10 Hz', min=0.01, max=1e4),
+    Param('drive_select_boundary', _DS.boundary, "amplifier_mode 'auto': the side the "
+          'crossover frequency itself belongs to', '', 'Table 16 ran 10 Hz on voltage drive',
+          choices=('voltage', 'charge')),
+    Param('drive_select_min_dwell_s', _DS.min_dwell_s, "amplifier_mode 'auto': least time "
+          'between two hand-overs', 's', '5 cycles at 10 Hz (Tables 16/17)', min=0.0,
+          max=100.0),
+    Param('max_handover_step_v', _D.max_handover_step_v, 'Largest stack-voltage change a '
+          'voltage/charge hand-over adds per control step', 'V',
+          '0.1 um sensor noise (Section 3.7) / (d coupling lever)', min=1e-3, max=170.0),
 ]
 
 RUN_SPECS = [
-    Param('control_rate_hz', 10000.0, 'Control step rate (one drive command per step)', 'Hz',
-          'docs/model.md: Table 7 needs several kHz', min=10.0, max=1e5, read_only=True),
+    Param('control_rate_hz', 0.0, 'Control step rate (one drive command per step; 0: the '
+          'time mode\'s default, 10 kHz lockstep, 1 kHz real time)', 'Hz',
+          'docs/model.md: Table 7 needs several kHz in simulation; Section 1.4: the laser '
+          'samples at 1 kHz, the rate this host sustains in real time (docs/performance.md)',
+          min=0.0, max=1e5, read_only=True),
     Param('time_mode', 'lockstep', 'lockstep: simulated time, plant owns /clock; realtime: '
           'wall-clock steps', '', '', choices=('lockstep', 'realtime'), read_only=True),
     Param('running', True, 'Step the plant (false: hold, for a runner that starts it '
@@ -92,9 +133,14 @@ RUN_SPECS = [
           min=0.0, max=1e6),
     Param('lockstep_timeout_s', 1.0, 'Wall time without the drive for the current step '
           'before the measurement is published again', 's', '', min=0.01, max=60.0),
-    Param('command_timeout_s', 0.05, 'Real time: no fresh drive for this long drives the '
-          'stack to safe_voltage and raises a fault', 's', 'Section 3.6 emergency stop',
-          min=1e-4, max=10.0),
+    Param('lockstep_watchdog_s', 5.0, 'Lockstep: wall time without the drive for the current '
+          'step before the plant raises a command-timeout fault and steps on its own at '
+          'safe_voltage, one step per 10 ms wall poll, until a drive comes back (0: off)', 's',
+          'Section 3.6 emergency stop; 5 x lockstep_timeout_s so re-sending gets its chances '
+          'first and a slow graph never trips it (docs/performance.md)', min=0.0, max=600.0),
+    Param('command_timeout_s', 0.05, 'Real time: no fresh drive received for this long '
+          'drives the stack to safe_voltage and raises a fault', 's',
+          'Section 3.6 emergency stop', min=1e-4, max=10.0),
     Param('safe_voltage', 0.0, 'Voltage applied on a command timeout', 'V', '', min=-20.0,
           max=150.0),
     Param('clock_period_s', 1e-3, 'Lockstep: publish /clock every this much plant time (the '
@@ -104,6 +150,21 @@ RUN_SPECS = [
           '', min=1e-3, max=100.0),
 ]
 
+# control_rate_hz = 0 resolves to these (docs/performance.md, real-time section).
+LOCKSTEP_RATE_HZ = 10000.0
+REALTIME_RATE_HZ = 1000.0
+# Real-time figures (latency, tick lag) are percentiles over this many recent samples.
+_WINDOW = 5000
+
+
+def control_rate(values):
+    """Return the control rate (Hz) a plant with these parameters steps at (0: the default)."""
+    r = float(values['control_rate_hz'])
+    if r > 0.0:
+        return r
+    return LOCKSTEP_RATE_HZ if values['time_mode'] == 'lockstep' else REALTIME_RATE_HZ
+
+
 _BW_FIELDS = {f.name for f in fields(BoucWenParams)}
 _PLANT_FIELDS = {f.name for f in fields(PlantParams)} - {'bouc_wen'}
 
@@ -112,8 +173,13 @@ def plant_params_from(values):
     """Build PlantParams from a parameter dict (unknown names ignored)."""
     bw = BoucWenParams(**{k[len('bouc_wen_'):]: v for k, v in values.items()
                           if k.startswith('bouc_wen_') and k[len('bouc_wen_'):] in _BW_FIELDS})
-    kw = {k: v for k, v in values.items() if k in _PLANT_FIELDS}
+    kw = {k: v for k, v in values.items() if k in _PLANT_FIELDS and k not in _NESTED}
     kw['seed'] = int(kw.get('seed', 0))
+    for prefix, cls in _NESTED.items():
+        names = {f.name for f in fields(cls)}
+        sub = {k[len(prefix) + 1:]: v for k, v in values.items() if k.startswith(prefix + '_')
+               and k[len(prefix) + 1:] in names}
+        kw[prefix] = cls(**sub)
     return replace(PlantParams(**kw), bouc_wen=bw)
 
 
@@ -124,23 +190,44 @@ class PlantSimulator(Node):
         self.params = ParameterSet(self, MODEL_SPECS + RUN_SPECS, self._validate, self._apply)
         self.plant = Plant(plant_params_from(self.params.values))
         self.lockstep = self.params['time_mode'] == 'lockstep'
-        self.dt = 1.0 / self.params['control_rate_hz']
+        self.rate_hz = control_rate(self.params.values)
+        self.dt = 1.0 / self.rate_hz
         self.dt_ns = int(round(self.dt * 1e9))
         self.k = 0
         self.command = 0.0
-        self.pending = {}            # stamp ns -> drive voltage (real time: latest wins)
+        self.pending = {}            # real time: stamp ns -> (drive V, received ns)
         self.counts = {'steps': 0, 'late_commands': 0, 'stale_commands': 0,
-                       'rejected_commands': 0, 'republished': 0, 'timeouts': 0}
+                       'rejected_commands': 0, 'republished': 0, 'timeouts': 0,
+                       'safe_steps': 0}
+        if not self.lockstep:
+            self.counts.update({'samples': 0, 'in_time_commands': 0, 'missed_ticks': 0})
+        self.latencies = collections.deque(maxlen=_WINDOW)   # real time: ns, sample -> drive
+        self.tick_lags = collections.deque(maxlen=_WINDOW)   # real time: ns after grid point
+        self._pub_ns = {}            # real time: stamp ns -> system time it was published
+        self._cmd_stamp = -1         # real time: stamp of the sample the command answers
+        self._drive_range = (math.inf, -math.inf)   # real time: extremes of drives taken
         self.started = False
+        self._handover_pending = False
         self.fault = ''
         self.clock_pub = self.create_publisher(Clock, '/clock', 10) if self.lockstep else None
         self.meas_pub = lockstep_publisher(self, JointState, 'measurement')
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
-        lockstep_subscription(self, JointState, 'drive', self._on_drive)
+        if self.lockstep:
+            lockstep_subscription(self, JointState, 'drive', self._on_drive)
+        else:
+            # With the message info: a drive is judged by when the middleware received
+            # it, not by when this executor got round to it.
+            self.drive_sub = lockstep_subscription(self, JointState, 'drive',
+                                                   self._on_drive_info)
         self.stamp_ns = 0
+        self._t0_ns = 0
         self.clock_every = max(1, int(round(self.params['clock_period_s'] / self.dt)))
         self._next_clock_k = 0
         self._last_progress = _monotonic()
+        # Lockstep watchdog: wall time the current step was first published, and the first
+        # step the plant took on its own in the running fault (None: no fault).
+        self._step_wall = _monotonic()
+        self._fault_k = None
         self._last_command_wall = _monotonic()
         self._next_diag = 0.0
         if self.lockstep:
@@ -148,9 +235,13 @@ class PlantSimulator(Node):
             self.create_timer(0.01, self._lockstep_poll)
         else:
             self.create_timer(self.dt, self._realtime_tick)
+            self._last_command_ns = 0
 
     # -- parameters -------------------------------------------------------------------
     def _validate(self, merged):
+        if 0.0 < merged['control_rate_hz'] < 10.0:
+            return f'control_rate_hz must be 0 (the default) or >= 10 Hz, got ' \
+                   f'{merged["control_rate_hz"]}'
         if merged['v_min'] >= merged['v_max']:
             return (f'v_min must be below v_max (got v_min={merged["v_min"]}, '
                     f'v_max={merged["v_max"]})')
@@ -170,18 +261,26 @@ class PlantSimulator(Node):
         # at the tick that made the current measurement.
         return self.k * self.dt_ns if self.lockstep else self.stamp_ns
 
-    def _publish_step(self):
+    def _publish_step(self, force_clock=False):
         t_ns = self._t_ns()
-        if self.clock_pub is not None and self.k >= self._next_clock_k:
+        # A re-sent or safe step carries /clock too: a node that joined late (a restarted
+        # controller) refuses stamps far ahead of its clock until the clock catches up.
+        if self.clock_pub is not None and (force_clock or self.k >= self._next_clock_k):
             self._next_clock_k = self.k + self.clock_every
             c = Clock()
             ns_to_stamp(c.clock, t_ns)
             self.clock_pub.publish(c)
         o = self.plant.output
+        if not self.lockstep:
+            self._pub_ns[t_ns] = time.time_ns()
+            self.counts['samples'] += 1
         self.meas_pub.publish(joint_state(t_ns, ('strain_gauge', 'laser'),
                                           (o.strain_gauge, o.laser), (o.v_piezo, o.v_piezo)))
+        if self._handover_pending:
+            self._handover_pending = False
+            self._publish_diagnostics(t_ns)
         if self.k * self.dt >= self._next_diag:
-            self._next_diag += self.params['diagnostics_period_s']
+            self._next_diag = max(self._next_diag, 0.0) + self.params['diagnostics_period_s']
             self._publish_diagnostics(t_ns)
 
     def _graph_ready(self):
@@ -193,19 +292,64 @@ class PlantSimulator(Node):
 
     def _lockstep_poll(self):
         if not self.params['running']:
+            # A hold is no silence of the controller: the watchdog counts from the restart.
+            self._step_wall = _monotonic()
             return
         if not self.started:
             if self._graph_ready():
                 self.started = True
                 self._publish_step()
-                self._last_progress = _monotonic()
+                self._last_progress = self._step_wall = _monotonic()
             return
         if self._finished():
             return
-        if _monotonic() - self._last_progress > self.params['lockstep_timeout_s']:
+        now = _monotonic()
+        watchdog = self.params['lockstep_watchdog_s']
+        if self._fault_k is None and watchdog > 0.0 and now - self._step_wall > watchdog:
+            self._raise_timeout()
+        if self._fault_k is not None:
+            # Simulated time goes on at safe_voltage, one step a poll, so the bag shows
+            # the stack discharging and the controller keeps getting fresh samples.
+            self.command = self.params['safe_voltage']
+            self._plant_step(self.command)
+            self.k += 1
+            self.counts['steps'] += 1
+            self.counts['safe_steps'] += 1
+            self._publish_step(force_clock=True)
+            self._last_progress = now
+        elif now - self._last_progress > self.params['lockstep_timeout_s']:
             self.counts['republished'] += 1
-            self._publish_step()
-            self._last_progress = _monotonic()
+            self._publish_step(force_clock=True)
+            self._last_progress = now
+
+    def _plant_step(self, v):
+        n = self.plant.handover_count
+        self.plant.step(v, self.dt)
+        if self.plant.handover_count != n:
+            # A hand-over goes into the bag at once, not at the next diagnostics period.
+            self.get_logger().info(
+                f'amplifier hand-over to {self.plant.drive_mode} drive at '
+                f'{self._t_ns() * 1e-9:.4f} s (drive frequency '
+                f'{self.plant.drive_f_hz:.2f} Hz)')
+            self._handover_pending = True
+
+    def _raise_timeout(self):
+        self._fault_k = self.k
+        self.fault = 'command timeout'
+        self.counts['timeouts'] += 1
+        self.get_logger().error(
+            f'lockstep: no drive for t = {self._t_ns() * 1e-9:.6f} s within '
+            f'lockstep_watchdog_s = {self.params["lockstep_watchdog_s"]} s: stepping at '
+            f'safe_voltage = {self.params["safe_voltage"]} V until drives come back')
+        self._publish_diagnostics(self._t_ns())
+
+    def _clear_timeout(self):
+        self.get_logger().info(
+            f'lockstep: drives back after {self.k - self._fault_k} safe step(s)')
+        self._fault_k = None
+        self.fault = ''
+        self._step_wall = _monotonic()
+        self._publish_diagnostics(self._t_ns())
 
     def _on_drive(self, msg):
         v = entry(msg, 'drive', 'effort')
@@ -214,50 +358,132 @@ class PlantSimulator(Node):
             return
         t_ns = stamp_to_ns(msg.header.stamp)
         if self.lockstep:
-            if not self.started or t_ns != self._t_ns() or self._finished():
+            current = self._t_ns()
+            if (self._fault_k is not None and not self._finished()
+                    and self._fault_k * self.dt_ns <= t_ns <= current):
+                # An answer to a sample published in the fault: the controller is back.
+                self._clear_timeout()
+            if not self.started or t_ns != current or self._finished():
                 self.counts['stale_commands'] += 1
                 return
             self.command = v
-            self.plant.step(v, self.dt)
+            self._plant_step(v)
             self.k += 1
             self.counts['steps'] += 1
-            self._last_progress = _monotonic()
+            self._last_progress = self._step_wall = _monotonic()
             self._publish_step()
-        else:
-            self.pending[t_ns] = v
 
-    def _realtime_tick(self):
+    def _on_drive_info(self, msg, info):
+        v = entry(msg, 'drive', 'effort')
+        if not math.isfinite(v):
+            self.counts['rejected_commands'] += 1
+            return
+        t_ns = stamp_to_ns(msg.header.stamp)
+        rx = info.get('received_timestamp') or time.time_ns()
+        if not self.started or t_ns not in self._pub_ns or t_ns <= self._cmd_stamp:
+            # Not a sample this plant published, or older than the command in force.
+            self.counts['stale_commands'] += 1
+            return
+        self.pending[t_ns] = (v, rx)
+        self._drive_range = (min(self._drive_range[0], v), max(self._drive_range[1], v))
+
+    def _drain_drives(self):
+        # The executor serves a node's timers before its subscriptions: a drive that came
+        # in with the tick would wait behind it, so the tick takes what has arrived.
+        sub = self.drive_sub
+        while True:
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:   # noqa: BLE001 - destroyed at shutdown: nothing to take
+                return
+            if taken is None:
+                return
+            self._on_drive_info(*taken)
+
+    def _realtime_tick(self, info: TimerInfo = None):
+        """Step the plant up to the latest grid point of the wall clock (docs/performance.md).
+
+        Grid: t_j = t0 + j/rate on the system clock, t0 the timer's first due time; the
+        sample published at t_j is stamped t_j. The command in force over [t_j, t_j+1]
+        is the newest drive the middleware received by t_j+1: so the drive answering the
+        sample t_k is on time when received within one period, and then acts over
+        [t_k, t_k+1] exactly as in lockstep (the target emulator's semantics); a later
+        one is counted late, the command before it is held over that interval, and it
+        takes over from the next one. A tick that runs more than a period late integrates
+        every interval since the last (held command), publishes only the newest sample
+        and counts the grid points it skipped (`missed_ticks`).
+        """
         if not self.params['running'] or self._finished():
             return
-        now = _monotonic()
+        now = time.time_ns()
         if not self.started:
             if not self._graph_ready():
                 return
             self.started = True
-            self._last_command_wall = now
-            # Stamps on a fixed grid from the start: the reference generator's lookahead
-            # and the controller's pairing need t_k + 1/rate to be the next stamp.
-            self._t0_ns = self.get_clock().now().nanoseconds
+            due = info.expected_call_time.nanoseconds if info is not None else 0
+            self._t0_ns = due if 0 < due <= now else now
+            self._last_command_ns = now
+            self.k = 0
+            self.stamp_ns = self._t0_ns
+            self._publish_step()
+            return
+        self._drain_drives()
+        j = (now - self._t0_ns) // self.dt_ns
+        d = self.params['duration_s']
+        if d > 0.0:
+            j = min(j, int(math.ceil(d / self.dt - 1e-9)))
+        if j <= self.k:
+            return
+        # How long after the grid point it was due the tick ran (a period or more: missed).
+        self.tick_lags.append(now - (self._t0_ns + (self.k + 1) * self.dt_ns))
+        prev = self.stamp_ns
+        answer = self.pending.get(prev)
+        if answer is not None and answer[1] <= prev + self.dt_ns:
+            self.counts['in_time_commands'] += 1
         else:
-            prev = self._t_ns()
-            if prev in self.pending:
-                self.command = self.pending.pop(prev)
-                self._last_command_wall = now
-                self.fault = ''
-            else:
-                self.counts['late_commands'] += 1
-            self.pending = {t: v for t, v in self.pending.items() if t > prev}
-            if now - self._last_command_wall > self.params['command_timeout_s']:
+            self.counts['late_commands'] += 1
+        self.counts['missed_ticks'] += j - self.k - 1
+        timeout_ns = int(self.params['command_timeout_s'] * 1e9)
+        safe = self.params['safe_voltage']
+        while self.k < j:
+            deadline = self._t0_ns + (self.k + 1) * self.dt_ns
+            ready = [t for t, (_, rx) in self.pending.items() if rx <= deadline]
+            if ready:
+                t = max(ready)
+                v, rx = self.pending[t]
+                sent = self._pub_ns.get(t)
+                if sent is not None:
+                    self.latencies.append(rx - sent)
+                self.command, self._cmd_stamp = v, t
+                self._last_command_ns = rx
+                self.pending = {s: e for s, e in self.pending.items() if s > t}
+                if self.fault:
+                    self.fault = ''
+                    self.get_logger().info('drives back: leaving the safe state')
+                    self._publish_diagnostics(self.stamp_ns)
+            if deadline - self._last_command_ns > timeout_ns:
                 if not self.fault:
                     self.counts['timeouts'] += 1
+                    self.fault = 'command timeout'
                     self.get_logger().error('no drive command within command_timeout_s: '
                                             'driving to safe_voltage')
-                self.fault = 'command timeout'
-                self.command = self.params['safe_voltage']
-            self.plant.step(self.command, self.dt)
+                    self._publish_diagnostics(self.stamp_ns)
+                self.command = safe
+            if self.fault:
+                self.counts['safe_steps'] += 1
+            self._plant_step(self.command)
             self.k += 1
             self.counts['steps'] += 1
         self.stamp_ns = self._t0_ns + self.k * self.dt_ns
+        if self._finished():
+            # The last figures of the run, whatever the diagnostics period.
+            self._next_diag = -math.inf
+        # A drive answering a sample older than command_timeout_s is stale: its sample's
+        # publish time can go (so can every one the command in force supersedes).
+        oldest = max(self._cmd_stamp, self.stamp_ns - timeout_ns)
+        for t in [t for t in self._pub_ns if t < oldest]:
+            del self._pub_ns[t]
         self._publish_step()
 
     def _publish_diagnostics(self, t_ns):
@@ -266,13 +492,30 @@ class PlantSimulator(Node):
         st = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id='simulator')
         st.level = DiagnosticStatus.ERROR if self.fault else DiagnosticStatus.OK
         st.message = self.fault or 'ok'
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        values = list(self.counts.items())
+        p = self.plant.params
+        if p.amplifier_mode == 'auto' or p.rate_dependent:
+            values += [('drive_mode', self.plant.drive_mode),
+                       ('handovers', self.plant.handover_count),
+                       ('handover_max_step_v', repr(float(self.plant.handover_max_step_v))),
+                       ('drive_f_hz', repr(float(self.plant.drive_f_hz))),
+                       ('rate_f_eq_hz', repr(float(self.plant.rate_f_eq_hz)))]
+        if not self.lockstep:
+            values += [('control_rate_hz', repr(self.rate_hz)),
+                       ('drive_v', repr(float(self.command))),
+                       ('drive_min_v', repr(float(self._drive_range[0]))),
+                       ('drive_max_v', repr(float(self._drive_range[1])))]
+            for name, data in (('latency', self.latencies), ('tick_lag', self.tick_lags)):
+                a = np.array(data, dtype=float) * 1e-9
+                qs = np.percentile(a, (50, 90, 99, 100)) if a.size else [math.nan] * 4
+                values += [(f'{name}_{q}_s', repr(float(v)))
+                           for q, v in zip(('p50', 'p90', 'p99', 'max'), qs)]
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in values]
         arr.status = [st]
         self.diag_pub.publish(arr)
 
 
 def _monotonic():
-    import time
     return time.monotonic()
 
 

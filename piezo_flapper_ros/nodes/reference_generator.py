@@ -15,6 +15,7 @@ from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
                      MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, stamp_to_ns)
+from .plant_simulator import LOCKSTEP_RATE_HZ, REALTIME_RATE_HZ
 from ..core import thesis
 from ..core.signals import make_reference
 
@@ -45,8 +46,9 @@ SPECS = [
     Param('f1_hz', thesis.CHIRP_F1_HZ, 'Chirp end frequency', 'Hz',
           'Section 4.4: 100 Hz; Appendix D: 2000 Hz', min=1e-4, max=1e5),
     Param('method', 'linear', 'Chirp frequency law', '', '', choices=('linear', 'logarithmic')),
-    Param('control_rate_hz', 10000.0, "Step rate, the same as the plant's: sets the lookahead "
-          'step', 'Hz', '', min=10.0, max=1e5, read_only=True),
+    Param('control_rate_hz', 0.0, "Step rate, the same as the plant's: sets the lookahead "
+          "step (0: the plant's default, 10 kHz in simulated time, 1 kHz in real time)", 'Hz',
+          'plant_simulator.control_rate', min=0.0, max=1e5, read_only=True),
     Param('lookahead_steps', 2, 'Steps ahead of the plant the reference is sent, so the '
           'reference and feedforward wait at the controller (docs/performance.md)', '', '',
           min=0, max=100, read_only=True),
@@ -79,7 +81,11 @@ class ReferenceGenerator(Node):
         super().__init__('reference_generator', **kwargs)
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
         self.reference = reference_from(self.params.values)
-        self.step_ns = int(round(1e9 / self.params['control_rate_hz']))
+        rate = self.params['control_rate_hz']
+        if rate <= 0.0:
+            sim = self.get_parameter('use_sim_time').value
+            rate = LOCKSTEP_RATE_HZ if sim else REALTIME_RATE_HZ
+        self.step_ns = int(round(1e9 / rate))
         self.lookahead_ns = self.step_ns * self.params['lookahead_steps']
         self.t0_ns = None
         self.last_sent_ns = None
@@ -90,6 +96,8 @@ class ReferenceGenerator(Node):
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
 
     def _validate(self, merged):
+        if 0.0 < merged['control_rate_hz'] < 10.0:
+            return 'control_rate_hz must be 0 (the default) or >= 10 Hz'
         try:
             reference_from(merged)
         except (ValueError, TypeError) as e:

@@ -1,0 +1,41 @@
+# Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
+# Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+# 16's reference), 3 cycles at 0.05 Hz, the thesis's own setup: voltage amplifier, PI + the fixed
+# Table 12 Bouc-Wen feedforward (Fig. 41). At 0.05 Hz the run is 60 s long: it runs at 1 kHz with
+# the 1 kHz gains (pi_controller.REALTIME_GAINS[1000]: kp 1e6, ki 1.5e9), 3 cycles (one inner).
+# The check is what the thesis measured with this setup (Table 16 test 2) and Table 5.
+name: beyond_0p05hz_fixed
+reproduces: Issue 10; Table 16 reference at 0.05 Hz, thesis setup
+description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
+  to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+  16''s reference), 3 cycles at 0.05 Hz, the thesis''s own setup: voltage amplifier, PI + the fixed Table
+  12 Bouc-Wen feedforward (Fig. 41). At 0.05 Hz the run is 60 s long: it runs at 1 kHz with the 1 kHz
+  gains (pi_controller.REALTIME_GAINS[1000]: kp 1e6, ki 1.5e9), 3 cycles (one inner). The check is what
+  the thesis measured with this setup (Table 16 test 2) and Table 5.'
+thesis:
+  hysteresis_percent: 1.0
+control_rate_hz: 1000.0
+quick: false
+nodes:
+  reference_generator:
+    kind: sine
+    unit: m
+    amplitude: 7.5e-06
+    offset: 7.5e-06
+    frequency_hz: 0.05
+    cycles: 3
+  pi_controller:
+    mode: pi_feedforward
+    kp: 1000000.0
+    ki: 1500000000.0
+  plant_simulator:
+    rate_dependent: true
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  max: 1.0
+  source: Table 16 test 2 (PI + compensator, thesis plant)
+- metric: hysteresis_percent
+  max: 3.0
+  source: Table 5

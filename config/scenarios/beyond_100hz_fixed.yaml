@@ -1,0 +1,47 @@
+# Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
+# Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+# 16's reference), 20 cycles at 100 Hz, the thesis's own setup: voltage amplifier, PI + the fixed
+# Table 12 Bouc-Wen feedforward (Fig. 41). At 100 Hz the laser and the analysis take every 10 kHz
+# step (as table17_charge_100hz), or a cycle would hold 10 samples; 20 cycles, so the adaptive
+# estimate has cycles to converge. The analysis has no way to skip the first cycles: the inner
+# mean leaves out only the first and the last, so the converging cycles count in it. The thesis
+# never ran this setup at 100 Hz (Table 17: charge amplifier, open loop, 1.8 %). The check
+# documents that the fixed voltage-drive setup misses Table 5's 3 % here (core figure ~4 %), the
+# gap issue 10 addresses.
+name: beyond_100hz_fixed
+reproduces: Issue 10; Table 16 reference at 100 Hz, thesis setup
+description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
+  to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+  16''s reference), 20 cycles at 100 Hz, the thesis''s own setup: voltage amplifier, PI + the fixed Table
+  12 Bouc-Wen feedforward (Fig. 41). At 100 Hz the laser and the analysis take every 10 kHz step (as
+  table17_charge_100hz), or a cycle would hold 10 samples; 20 cycles, so the adaptive estimate has cycles
+  to converge. The analysis has no way to skip the first cycles: the inner mean leaves out only the first
+  and the last, so the converging cycles count in it. The thesis never ran this setup at 100 Hz (Table
+  17: charge amplifier, open loop, 1.8 %). The check documents that the fixed voltage-drive setup misses
+  Table 5''s 3 % here (core figure ~4 %), the gap issue 10 addresses.'
+thesis:
+  hysteresis_percent: 1.8
+control_rate_hz: 10000.0
+quick: false
+nodes:
+  reference_generator:
+    kind: sine
+    unit: m
+    amplitude: 7.5e-06
+    offset: 7.5e-06
+    frequency_hz: 100.0
+    cycles: 20
+  pi_controller:
+    mode: pi_feedforward
+  plant_simulator:
+    rate_dependent: true
+    laser_rate_hz: 0.0
+  hysteresis_analyzer:
+    sample_rate_hz: 0.0
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  min: 3.0
+  source: 'Table 5''s 3 % missed: the voltage-drive setup at 100 Hz (Section 5.3: why the thesis used
+    the charge amplifier there)'

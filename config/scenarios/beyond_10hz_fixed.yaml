@@ -1,0 +1,37 @@
+# Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
+# Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+# 16's reference), 5 cycles at 10 Hz, the thesis's own setup: voltage amplifier, PI + the fixed
+# Table 12 Bouc-Wen feedforward (Fig. 41). The check is what the thesis measured with this setup
+# (Table 16 test 6) and Table 5.
+name: beyond_10hz_fixed
+reproduces: Issue 10; Table 16 reference at 10 Hz, thesis setup
+description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
+  to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+  16''s reference), 5 cycles at 10 Hz, the thesis''s own setup: voltage amplifier, PI + the fixed Table
+  12 Bouc-Wen feedforward (Fig. 41). The check is what the thesis measured with this setup (Table 16
+  test 6) and Table 5.'
+thesis:
+  hysteresis_percent: 2.0
+control_rate_hz: 10000.0
+quick: true
+nodes:
+  reference_generator:
+    kind: sine
+    unit: m
+    amplitude: 7.5e-06
+    offset: 7.5e-06
+    frequency_hz: 10.0
+    cycles: 5
+  pi_controller:
+    mode: pi_feedforward
+  plant_simulator:
+    rate_dependent: true
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  max: 2.0
+  source: Table 16 test 6 (PI + compensator, thesis plant)
+- metric: hysteresis_percent
+  max: 3.0
+  source: Table 5

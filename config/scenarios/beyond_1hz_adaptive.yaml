@@ -1,0 +1,42 @@
+# Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
+# Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+# 16's reference), 5 cycles at 1 Hz, PI + the adaptive compensator (RLS re-identification of A,
+# B, C from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. Issue
+# 10's claim: below 1 % hysteresis.
+name: beyond_1hz_adaptive
+reproduces: Issue 10; Table 16 reference at 1 Hz, adaptive
+description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
+  to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+  16''s reference), 5 cycles at 1 Hz, PI + the adaptive compensator (RLS re-identification of A, B, C
+  from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. Issue 10''s claim:
+  below 1 % hysteresis.'
+thesis:
+  hysteresis_percent: 1.5
+control_rate_hz: 10000.0
+quick: false
+nodes:
+  reference_generator:
+    kind: sine
+    unit: m
+    amplitude: 7.5e-06
+    offset: 7.5e-06
+    frequency_hz: 1.0
+    cycles: 5
+  pi_controller:
+    mode: pi_feedforward
+  plant_simulator:
+    rate_dependent: true
+  bouc_wen_compensator:
+    adaptive: true
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  max: 1.0
+  source: 'issue 10: below 1 % at every frequency'
+- metric: hysteresis_percent
+  max: 3.0
+  source: Table 5
+- metric: estimate_count
+  min: 1
+  source: the adaptive compensator published estimates

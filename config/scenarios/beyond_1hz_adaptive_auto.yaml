@@ -1,0 +1,49 @@
+# Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
+# Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+# 16's reference), 5 cycles at 1 Hz, PI + the adaptive compensator + amplifier_mode auto (voltage
+# drive below, charge drive above a 10 Hz crossover of the drive frequency, bumpless hand-over;
+# core/drive_select.py). Issue 10's claim: below 1 % hysteresis.
+name: beyond_1hz_adaptive_auto
+reproduces: Issue 10; Table 16 reference at 1 Hz, adaptive + auto drive
+description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
+  to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+  16''s reference), 5 cycles at 1 Hz, PI + the adaptive compensator + amplifier_mode auto (voltage drive
+  below, charge drive above a 10 Hz crossover of the drive frequency, bumpless hand-over; core/drive_select.py).
+  Issue 10''s claim: below 1 % hysteresis.'
+thesis:
+  hysteresis_percent: 1.5
+control_rate_hz: 10000.0
+quick: false
+nodes:
+  reference_generator:
+    kind: sine
+    unit: m
+    amplitude: 7.5e-06
+    offset: 7.5e-06
+    frequency_hz: 1.0
+    cycles: 5
+  pi_controller:
+    mode: pi_feedforward
+  plant_simulator:
+    rate_dependent: true
+    amplifier_mode: auto
+  bouc_wen_compensator:
+    adaptive: true
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  max: 1.0
+  source: 'issue 10: below 1 % at every frequency'
+- metric: hysteresis_percent
+  max: 3.0
+  source: Table 5
+- metric: estimate_count
+  min: 1
+  source: the adaptive compensator published estimates
+- metric: drive_mode_charge
+  max: 0
+  source: 'Section 5.3: voltage drive up to 10 Hz (Table 16)'
+- metric: handover_max_step_v
+  max: 0.3026927764717832
+  source: max_handover_step_v (0.1 um of nozzle stroke, Section 3.7)

@@ -1,0 +1,37 @@
+# Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
+# Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+# 16's reference), 5 cycles at 1 Hz, the thesis's own setup: voltage amplifier, PI + the fixed
+# Table 12 Bouc-Wen feedforward (Fig. 41). The check is what the thesis measured with this setup
+# (Table 16 test 4) and Table 5.
+name: beyond_1hz_fixed
+reproduces: Issue 10; Table 16 reference at 1 Hz, thesis setup
+description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
+  to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
+  16''s reference), 5 cycles at 1 Hz, the thesis''s own setup: voltage amplifier, PI + the fixed Table
+  12 Bouc-Wen feedforward (Fig. 41). The check is what the thesis measured with this setup (Table 16
+  test 4) and Table 5.'
+thesis:
+  hysteresis_percent: 1.5
+control_rate_hz: 10000.0
+quick: false
+nodes:
+  reference_generator:
+    kind: sine
+    unit: m
+    amplitude: 7.5e-06
+    offset: 7.5e-06
+    frequency_hz: 1.0
+    cycles: 5
+  pi_controller:
+    mode: pi_feedforward
+  plant_simulator:
+    rate_dependent: true
+analysis:
+  kind: cycles
+checks:
+- metric: hysteresis_percent
+  max: 1.5
+  source: Table 16 test 4 (PI + compensator, thesis plant)
+- metric: hysteresis_percent
+  max: 3.0
+  source: Table 5

@@ -1,0 +1,170 @@
+"""Issue 10 over the node graph: the adaptive compensator node and the automatic drive.
+
+The core behaviour (convergence, invertibility, the hand-over bound) is tested in
+test_adaptive.py and test_drive_select.py; here the same code runs behind the nodes'
+topics and parameters, composed and as processes.
+"""
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+
+from piezo_flapper_ros.core import thesis
+from piezo_flapper_ros.core.bouc_wen import NAMED_SETS
+from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.nodes.common import stamp_to_ns
+
+RATE = 10000.0
+DT_NS = 100_000
+STROKE = thesis.CLOSED_LOOP_STROKE_M
+# The plant runs Table 15's 1 Hz triangle set, the compensator starts from Table 12:
+# the mismatch the adaptive mode has to find (test_adaptive.py uses the same pair).
+PLANT_SET = NAMED_SETS['table15_1Hz_triangle']
+SEED = NAMED_SETS['table12']
+
+
+def _bw(prefix_params):
+    return {f'bouc_wen_{k}': getattr(prefix_params, k) for k in ('A', 'B', 'C', 'd')}
+
+
+def _params(f, cycles, compensator=None, plant=None):
+    node_params = {
+        'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
+                                'frequency_hz': f, 'cycles': cycles},
+        'plant_simulator': {'duration_s': cycles / f, **(plant or {})},
+        'bouc_wen_compensator': dict(compensator or {}),
+        'hysteresis_analyzer': {'period_s': 1.0 / f},
+    }
+    return graph_parameters(node_params, RATE)
+
+
+def _run(params, f, cycles, processes=False, during=None, topics=(), col_ref=None):
+    client = Client()
+    graph = Graph(params, processes=processes)
+    diags = []
+    client.node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 100)
+    try:
+        graph.start()
+        col = Collector(client, '', ('measurement', 'analysis') + tuple(topics))
+        if col_ref is not None:
+            col_ref.append(col)
+        client.wait_for_graph(graph, timeout=60.0)
+        assert client.spin_until(col.matched, 30.0)
+        run_lockstep(client, graph, int(round(cycles / f * RATE)) * DT_NS, col, 300.0,
+                     on_progress=during and (lambda t_s: during(client, t_s)))
+        client.spin_until(lambda: len(col.messages['analysis']) >= cycles, 30.0)
+        # The plant's last diagnostics (sent every 0.1 s of plant time) are in.
+        client.spin_until(lambda: False, 0.3)
+        return col, diags
+    finally:
+        graph.stop()
+        client.close()
+
+
+def _estimates(col):
+    return np.array([m.position[:3] for m in col.messages['compensator_estimate']])
+
+
+def _hysteresis(col):
+    return np.array([m.position[list(m.name).index('hysteresis_percent')]
+                     for m in col.messages['analysis']])
+
+
+def _plant_status(diags):
+    last = [s for a in diags for s in a.status if s.name == '/plant_simulator'][-1]
+    return {kv.key: kv.value for kv in last.values}
+
+
+@pytest.mark.parametrize('processes', [False, True], ids=['composed', 'processes'])
+def test_adaptive_compensator_node_finds_the_plant_set_and_beats_the_fixed_one(processes):
+    f, cycles = 10.0, 4
+    plant = _bw(PLANT_SET)
+    fixed, _ = _run(_params(f, cycles, {**_bw(SEED)}, plant), f, cycles)
+    adapt, _ = _run(_params(f, cycles, {**_bw(SEED), 'adaptive': True}, plant), f, cycles,
+                    processes=processes, topics=('compensator_estimate',))
+    est = _estimates(adapt)
+    assert len(est) > 10, 'the estimator published too few estimates'
+    true = np.array([PLANT_SET.A, PLANT_SET.B, PLANT_SET.C])
+    # test_adaptive.py: within ~3-6 % of the new set 2-3 cycles after a change (10 Hz);
+    # here the run starts mismatched, so the last estimate must be within 10 %
+    # (|dC| measured against B, C being a small difference of two rates).
+    err = np.abs(est[-1] - true) / np.array([true[0], true[1], true[1]])
+    assert err.max() < 0.10, f'estimate {est[-1]} vs plant {true}: errors {err}'
+    # Invertibility at every published estimate: d > 2AB/(B+C).
+    d = SEED.d
+    assert all(d > 2 * a * b / (b + c) for a, b, c in est)
+    # The thesis metric (laser vs reference, inner cycles): the adapted compensator
+    # leaves less hysteresis than the fixed Table 12 one at 10 Hz (core figures
+    # 0.39 % vs 0.67 %, test_adaptive.py).
+    h_fixed, h_adapt = _hysteresis(fixed)[1:-1].mean(), _hysteresis(adapt)[2:-1].mean()
+    print(f'\n10 Hz, plant on Table 15 1 Hz triangle: fixed {h_fixed:.3f} %, '
+          f'adaptive {h_adapt:.3f} %, final estimate {est[-1]}')
+    assert h_adapt < h_fixed
+
+
+def test_adaptive_runs_are_bit_identical_composed_and_as_processes():
+    f, cycles = 10.0, 2
+    params = _params(f, cycles, {**_bw(SEED), 'adaptive': True}, _bw(PLANT_SET))
+    a, _ = _run(params, f, cycles, topics=('compensator_estimate',))
+    b, _ = _run(params, f, cycles, processes=True, topics=('compensator_estimate',))
+
+    def trace(col):
+        seen = {}
+        for m in col.messages['measurement']:
+            seen.setdefault(stamp_to_ns(m.header.stamp), m.position[1])
+        return np.array([seen[k] for k in sorted(seen)])
+
+    assert np.array_equal(trace(a), trace(b))
+    assert np.array_equal(_estimates(a), _estimates(b))
+
+
+def test_adaptive_estimate_freezes_resets_and_refuses_a_non_invertible_seed():
+    f, cycles = 10.0, 3
+    params = _params(f, cycles, {**_bw(SEED), 'adaptive': True}, _bw(PLANT_SET))
+    events = {}
+    col_ref = []
+
+    def during(client, t_s):
+        node = '/bouc_wen_compensator'
+        n = len(col_ref[0].messages['compensator_estimate'])
+        if t_s >= 0.1 and 'frozen' not in events:
+            assert client.set_parameters(node, {'adaptive_frozen': True})[0][0]
+            client.spin_until(lambda: False, 0.05)
+            events['frozen'] = len(col_ref[0].messages['compensator_estimate'])
+        elif t_s >= 0.2 and 'reset' not in events:
+            events['before_reset'] = n
+            # A seed breaking d > 2AB/(B+C) is refused and changes nothing.
+            ok, reason = client.set_parameters(node, {'bouc_wen_A': 5 * SEED.A})[0]
+            assert not ok and 'invert' in reason.lower(), reason
+            assert client.set_parameters(node, {'adaptive_frozen': False,
+                                                'adaptive_reset_epoch': 1})[0][0]
+            events['reset'] = n
+
+    col, _ = _run(params, f, cycles, during=during, topics=('compensator_estimate',),
+                  col_ref=col_ref)
+    assert set(events) == {'frozen', 'before_reset', 'reset'}
+    est = _estimates(col)
+    # Frozen: no new estimate between the freeze and the reset (0.1 s at 10 Hz closes
+    # about 30 regression rows of 3 V when adapting; one may have been in flight).
+    assert events['frozen'] >= 5
+    assert events['before_reset'] - events['frozen'] <= 1
+    # Reset: an estimate equal to the seed is published, then it adapts on.
+    after = est[events['reset']:]
+    seed = np.array([SEED.A, SEED.B, SEED.C])
+    assert np.any(np.all(np.isclose(after, seed, rtol=1e-12), axis=1))
+    assert not np.allclose(after[-1], seed, rtol=1e-3)
+
+
+@pytest.mark.parametrize('f,mode,handovers', [(10.0, 'voltage', 0), (100.0, 'charge', 1)])
+def test_auto_drive_picks_the_thesis_amplifier_without_a_voltage_step(f, mode, handovers):
+    # Table 16 ran 10 Hz on the voltage amplifier, Table 17's 100 Hz on the charge one.
+    cycles = 8 if f == 10.0 else 40
+    col, diags = _run(_params(f, cycles, plant={'amplifier_mode': 'auto'}), f, cycles)
+    st = _plant_status(diags)
+    assert st['drive_mode'] == mode
+    assert int(st['handovers']) == handovers
+    bound = 0.3026927764717832   # max_handover_step_v default: 0.1 um of nozzle stroke
+    assert float(st['handover_max_step_v']) <= bound + 1e-12
+    print(f'\n{f} Hz auto drive: {st["drive_mode"]}, {st["handovers"]} hand-over(s), '
+          f'largest hand-over step {float(st["handover_max_step_v"]):.4f} V, '
+          f'drive estimate {float(st["drive_f_hz"]):.2f} Hz')

@@ -1,0 +1,220 @@
+"""SIGKILL faults in a multi-process lockstep run, and restarts (docs/faults.md).
+
+Each of the five nodes is killed mid-run: the runner must name it (node, pid, signal),
+close the bag and raise NodeDied; the bag must hold every message the recorder
+received, with the plant's samples contiguous up to the end; where the plant lives on,
+the killed loop must land in its safe state (command-timeout fault, piezo voltage at
+safe_voltage). Kill-to-fault times are wall-clock figures: they are bounded below by
+the watchdog's logic, never above, and printed (pytest -s) for the record.
+"""
+
+import os
+import signal
+import time
+
+import pytest
+
+from piezo_flapper_ros import experiment
+from piezo_flapper_ros import scenario as scn
+from piezo_flapper_ros.bag.reader import decode_joint_state, open_bag
+from piezo_flapper_ros.core import thesis
+from piezo_flapper_ros.graph import (Client, Collector, Graph, graph_parameters, NODES,
+                                     NodeDied, SAFE_VOLTAGE_TOL_V)
+
+RATE = 10000.0                  # Hz: the rate the default PI gains are tuned for
+DT_NS = 100_000
+F = 10.0                        # Hz
+STROKE = thesis.CLOSED_LOOP_STROKE_M
+# lockstep_watchdog_s: short so a test stays short, long enough that a start-up stall on
+# a loaded 2-core machine does not trip it (0.5 s did, at load 15)
+WATCHDOG_S = 1.0
+# safe_voltage: away from where the run was, so reaching it is the plant's doing
+SAFE_V = 20.0
+KILL_AT_S = 0.005               # plant time of the kill: 50 steps into the run
+
+SCENARIO = f"""
+name: fault_{{node}}
+reproduces: none (fault injection)
+description: a PI + compensator sine run killed mid-run
+control_rate_hz: {RATE}
+nodes:
+  reference_generator: {{{{kind: sine, amplitude: {STROKE / 2}, offset: {STROKE / 2},
+                        frequency_hz: {F}, cycles: 10}}}}
+  pi_controller: {{{{mode: pi_feedforward}}}}
+  plant_simulator: {{{{lockstep_watchdog_s: {WATCHDOG_S}, lockstep_timeout_s: 0.1,
+                     safe_voltage: {SAFE_V}}}}}
+analysis: {{{{kind: cycles}}}}
+checks: []
+"""
+
+
+def _bag_counts(path):
+    """Per-topic message counts read back from the bag, plant samples, fault diagnostics."""
+    counts, samples, faults = {}, [], []
+    drives = []
+    with open_bag(path) as bag:
+        for topic, msgtype, t_log, raw in bag.messages():
+            counts[topic] = counts.get(topic, 0) + 1
+            if topic == '/measurement':
+                stamp, _, _, effort = decode_joint_state(raw)
+                samples.append((stamp, effort[0]))
+            elif topic == '/drive':
+                drives.append(decode_joint_state(raw)[3][0])
+            elif topic == '/diagnostics':
+                msg = bag.deserialize(raw, msgtype)
+                if any(s.level >= 2 and s.message == 'command timeout' for s in msg.status):
+                    faults.append((t_log, msg.header.stamp.sec * 1_000_000_000
+                                   + msg.header.stamp.nanosec))
+    # Every drive command and every voltage the stack saw, up to the fault and after it,
+    # inside the amplifier's window (Section 3.6: -20..150 V).
+    assert drives and all(-20.0 <= v <= 150.0 for v in drives)
+    assert all(-20.0 <= v <= 150.0 for _, v in samples)
+    return counts, samples, faults
+
+
+def _run_and_kill(tmp_path, node):
+    path = tmp_path / f'fault_{node}.yaml'
+    path.write_text(SCENARIO.format(node=node))
+    sc = scn.load(str(path))
+    state = {}
+
+    def on_graph(graph):
+        state['graph'] = graph
+
+    def on_progress(t_sim):
+        if 'killed_ns' not in state and t_sim >= KILL_AT_S:
+            p = state['graph'].procs[node]
+            state['pid'] = p.pid
+            state['killed_ns'] = time.time_ns()
+            os.kill(p.pid, signal.SIGKILL)
+
+    with pytest.raises(NodeDied) as info:
+        experiment.run(sc, str(tmp_path / 'out'), processes=True, timeout=120.0,
+                       on_progress=on_progress, on_graph=on_graph)
+    return info.value, state
+
+
+@pytest.mark.parametrize('node', NODES)
+def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node):
+    died, state = _run_and_kill(tmp_path, node)
+    # Which node, which pid, which signal, in the one line the runner prints.
+    assert [(d.name, d.pid, d.signal) for d in died.deaths] == [
+        (node, state['pid'], 'SIGKILL')]
+    line = died.line()
+    assert '\n' not in line and f'{node} (pid {state["pid"]}) killed by SIGKILL' in line
+    assert died.t_sim_s >= KILL_AT_S and 'closed' in line
+    assert os.path.exists(os.path.join(os.path.dirname(died.bag), 'fault.json'))
+    # Nothing the recorder received is missing from the bag (its counters vs read back).
+    counts, samples, faults = _bag_counts(died.bag)
+    received = died.recorder['received']
+    assert {t: counts.get(t, 0) for t in received} == received
+    assert sum(counts.values()) == died.recorder['written']
+    # ...and it received every plant sample: stamps contiguous from t = 0 (one per step,
+    # a re-sent stalled step counts once) up to at least the kill.
+    stamps = sorted({s for s, _ in samples})
+    assert stamps == [k * DT_NS for k in range(len(stamps))]
+    assert stamps[-1] * 1e-9 >= KILL_AT_S
+    # A slow start can trip the watchdog too (it clears on the first drive): only what
+    # comes after the kill belongs to it.
+    faults = [f for f in faults if f[0] >= state['killed_ns']]
+    plant_lives = node != 'plant_simulator'
+    in_loop = node in ('reference_generator', 'bouc_wen_compensator', 'pi_controller')
+    if in_loop:
+        # The loop is broken: the plant's watchdog raises 'command timeout' no sooner
+        # than lockstep_watchdog_s after the last drive (which came before the kill;
+        # 10 ms is the most a drive in flight at the kill can land after it).
+        assert faults, 'no command-timeout fault recorded'
+        kill_to_fault = (faults[0][0] - state['killed_ns']) * 1e-9
+        print(f'\n{node}: kill -> fault diagnostics {kill_to_fault:.3f} s '
+              f'(watchdog {WATCHDOG_S} s); recorder {died.recorder["written"]} messages')
+        assert kill_to_fault >= WATCHDOG_S - 0.01
+        # From the fault on the plant steps at safe_voltage: the piezo voltage the
+        # measurement reports reaches it (the amplifier's ~kHz bandwidth settles it
+        # within a few 0.1 ms steps, docs/model.md).
+        t_fault = faults[0][1]
+        after = [v for s, v in samples if s > t_fault]
+        assert after and abs(after[-1] - SAFE_V) <= SAFE_VOLTAGE_TOL_V
+        before = [v for s, v in samples if s <= t_fault]
+        assert abs(before[-1] - SAFE_V) > 1.0      # it was driven elsewhere before
+    else:
+        # Analyzer: not in the loop, which ran on; plant: nothing left to fault.
+        assert not faults
+        if plant_lives:
+            assert stamps[-1] * 1e-9 > died.t_sim_s
+
+
+def _collector_drives(collector):
+    drives = {}
+    for m in collector.messages['drive']:
+        drives.setdefault(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,
+                          m.effort[0])
+    return drives
+
+
+def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
+    node_params = {
+        'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2,
+                                'offset': STROKE / 2, 'frequency_hz': F, 'cycles': 10},
+        'pi_controller': {'mode': 'pi_feedforward'},
+        'plant_simulator': {'duration_s': 1.0, 'lockstep_watchdog_s': WATCHDOG_S,
+                            'lockstep_timeout_s': 0.1, 'safe_voltage': SAFE_V},
+        'hysteresis_analyzer': {'period_s': 1.0 / F},
+    }
+    params = graph_parameters(node_params, RATE)
+    client = Client()
+    graph = Graph(params, processes=True)
+    try:
+        graph.start()
+        col = Collector(client, '', ('measurement', 'drive'))
+        client.wait_for_graph(graph, timeout=60.0)
+        assert client.spin_until(col.matched, 30.0)
+        assert client.set_parameters('/plant_simulator', {'running': True})[0][0]
+
+        def reach(t_s):
+            assert client.spin_until(lambda: col.last_stamp_ns >= t_s * 1e9, 120.0)
+            assert not graph.dead()
+
+        reach(KILL_AT_S)
+        # Analyzer: not in the loop; killed and restarted, the loop never notices.
+        os.kill(graph.procs['hysteresis_analyzer'].pid, signal.SIGKILL)
+        assert client.spin_until(lambda: 'hysteresis_analyzer' in graph.dead(), 10.0)
+        graph.restart('hysteresis_analyzer')
+        reach(2 * KILL_AT_S)
+        # Controller: killed, the plant holds, then steps at safe_voltage after the
+        # watchdog; restarted, it answers the next sample and lockstep resumes.
+        k_kill = col.last_stamp_ns
+        os.kill(graph.procs['pi_controller'].pid, signal.SIGKILL)
+        assert client.spin_until(lambda: 'pi_controller' in graph.dead(), 10.0)
+        graph.restart('pi_controller')
+        # The plant steps at safe_voltage until the new controller answers a sample.
+        assert client.spin_until(lambda: max(_collector_drives(col), default=0) > k_kill
+                                 + 2 * DT_NS, 30.0)
+        reach(col.last_stamp_ns * 1e-9 + 0.002)
+    finally:
+        graph.stop()
+        client.close()
+    # Every step is there once, before and after both restarts: nothing was lost.
+    stamps = sorted({m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+                     for m in col.messages['measurement']})
+    assert stamps == [k * DT_NS for k in range(len(stamps))]
+    # The voltage step at the controller's restart: its first drive against the last
+    # one the plant applied before (the plant holds that voltage, or the safe one).
+    # The restart is where the drives resume: after the gap of the plant's own safe
+    # steps, or at the very next sample when the new controller came within the
+    # watchdog time and the plant held the step.
+    drives = _collector_drives(col)
+    ts = sorted(drives)
+    gaps = [i for i in range(1, len(ts)) if ts[i] - ts[i - 1] > DT_NS and ts[i] > k_kill]
+    cut = gaps[0] if gaps else next(i for i, t in enumerate(ts) if t > k_kill)
+    old, new = ts[:cut], ts[cut:]
+    assert old and new
+    v_plant = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec: m.effort[0]
+               for m in col.messages['measurement']}
+    first = min(new)
+    step = drives[first] - v_plant[first]
+    normal = max(abs(drives[b] - drives[a]) for a, b in zip(sorted(old), sorted(old)[1:]))
+    print(f'\ncontroller restart: first drive {drives[first]:.3f} V against the held '
+          f'{v_plant[first]:.3f} V: step {step:+.3f} V (largest step before: {normal:.3f} V)')
+    # pi_controller joins a running plant from the voltage its stack holds (its first
+    # drive equals it), so the restart adds no step larger than the loop's own steps.
+    assert abs(step) <= normal

@@ -1,0 +1,254 @@
+"""plant_simulator in real time: the five nodes on the wall clock, composed and as processes.
+
+The Table 16 1 Hz point with PI + Bouc-Wen feedforward, 0-15 um, for 3 s. On this 2-core
+machine the five-node graph needs ~1.9 cores at 1 kHz as processes (docs/performance.md),
+so the loop runs at RATE = 500 Hz, the rate it sustains, under SCHED_FIFO as a real-time
+host would run it (root here and on CI; refused otherwise, then under time sharing).
+Asserted exactly: the plant's own accounting (every grid interval integrated, every
+published sample judged once). Asserted with generous bounds: the in-time share, the
+achieved sample rate, the analyzer's hysteresis figure, the drive inside its limits.
+Every wait has a timeout. The lockstep watchdog (wall time, no drive) is tested here too.
+"""
+
+import contextlib
+import math
+import os
+import statistics
+import subprocess
+import sys
+
+from diagnostic_msgs.msg import DiagnosticArray
+import pytest
+from sensor_msgs.msg import JointState
+
+from piezo_flapper_ros.core import thesis
+from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
+from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
+                                            lockstep_subscription, stamp_to_ns)
+from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+
+RATE = 500.0                 # Hz, module docstring
+F = 1.0                      # Hz, Table 16's middle point
+CYCLES = 4
+STROKE = thesis.CLOSED_LOOP_STROKE_M
+PRIORITY = 20                # SCHED_FIFO, as test_hardware_bridge.py's nodes
+# 20 kHz internal steps instead of 100 kHz: the plant's integration sits on the loop's
+# critical path; the core loop at 1 kHz gives the same figure (0.1363 vs 0.1362 %).
+INTERNAL_RATE_HZ = 20000.0
+
+
+class PlantDiagnostics:
+    """The plant's diagnostics as {key: value} dicts, in arrival order."""
+
+    def __init__(self, client):
+        self.statuses = []
+        client.node.create_subscription(DiagnosticArray, '/diagnostics', self._on, 100)
+
+    def _on(self, msg):
+        for st in msg.status:
+            if st.name == '/plant_simulator':
+                d = {kv.key: kv.value for kv in st.values}
+                d['_message'] = st.message
+                d['_stamp_ns'] = stamp_to_ns(msg.header.stamp)
+                self.statuses.append(d)
+
+    def fault_spans(self):
+        """[(first, last) stamp ns] of the runs of diagnostics that reported a fault."""
+        spans, start = [], None
+        for d in self.statuses:
+            if d['_message'] != 'ok' and start is None:
+                start = d['_stamp_ns']
+            elif d['_message'] == 'ok' and start is not None:
+                spans.append((start, d['_stamp_ns']))
+                start = None
+        if start is not None:
+            spans.append((start, math.inf))
+        return spans
+
+    @property
+    def last(self):
+        return self.statuses[-1] if self.statuses else {}
+
+
+def _fifo(pid, priority=PRIORITY):
+    """SCHED_FIFO for every thread of pid (refused without root: nothing changes)."""
+    subprocess.run(['chrt', '-a', '-f', '-p', str(priority), str(pid)],
+                   capture_output=True, timeout=10, check=False)
+
+
+def _normal(pid):
+    subprocess.run(['chrt', '-a', '-o', '-p', '0', str(pid)], capture_output=True,
+                   timeout=10, check=False)
+
+
+@contextlib.contextmanager
+def _realtime_process():
+    """This process (a composed graph's executor thread) under SCHED_FIFO, GIL handed fast.
+
+    Threads started inside inherit the policy; on leaving, every thread goes back.
+    """
+    interval = sys.getswitchinterval()
+    # The runner's thread and the executor's share the GIL: hand it over within 0.1 ms
+    # instead of 5 ms (hardware_bridge does the same).
+    sys.setswitchinterval(1e-4)
+    _fifo(os.getpid())
+    try:
+        yield
+    finally:
+        _normal(os.getpid())
+        sys.setswitchinterval(interval)
+
+
+def _run(processes, seconds=CYCLES / F, timeout=90.0):
+    """Run the 1 Hz point; return (plant diagnostics, analysis messages)."""
+    gains = REALTIME_GAINS[RATE]
+    params = graph_parameters({
+        'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
+                                'frequency_hz': F, 'cycles': CYCLES + 2},
+        'pi_controller': {'mode': 'pi_feedforward', **gains},
+        'hysteresis_analyzer': {'period_s': 1.0 / F, 'sample_rate_hz': 0.0},
+        'plant_simulator': {'duration_s': seconds, 'internal_rate_hz': INTERNAL_RATE_HZ},
+    }, RATE, 'realtime', listeners=0)
+    client = Client()
+    graph = Graph(params, processes=processes)
+    with (_realtime_process() if not processes else contextlib.nullcontext()):
+        try:
+            graph.start()
+            for p in graph.procs.values():
+                _fifo(p.pid)
+            # Only `analysis`: a subscriber to the 500 Hz topics here would take CPU (and,
+            # composed, the GIL) from the loop; the plant reports the drives' extremes.
+            collector = Collector(client, '', ('analysis',))
+            diag = PlantDiagnostics(client)
+            client.wait_for_graph(graph, 60.0)
+            ok = client.set_parameters('/plant_simulator', {'running': True})
+            assert ok == [(True, '')], ok
+            steps = int(round(seconds * RATE))
+            done = client.spin_until(
+                lambda: int(diag.last.get('steps', -1)) >= steps
+                and len(collector.messages['analysis']) >= CYCLES - 1, seconds + timeout)
+            assert done, f'run did not finish: last diagnostics {diag.last}'
+            client.spin_until(lambda: False, 0.3)
+        finally:
+            graph.stop()
+            client.close()
+    return diag, collector.messages['analysis']
+
+
+def _check(diag, analysis, mode):
+    d = diag.last
+    steps = int(round(CYCLES / F * RATE))
+    c = {k: int(d[k]) for k in ('steps', 'samples', 'missed_ticks', 'in_time_commands',
+                                'late_commands', 'rejected_commands', 'safe_steps',
+                                'timeouts')}
+    late_share = c['late_commands'] / max(1, c['samples'] - 1)
+    achieved = c['samples'] / (CYCLES / F)
+    lat = {q: float(d[f'latency_{q}_s']) * 1e3 for q in ('p50', 'p90', 'p99', 'max')}
+    lag = {q: float(d[f'tick_lag_{q}_s']) * 1e3 for q in ('p50', 'p90', 'p99', 'max')}
+    h = [m.position[1] for m in analysis]
+    print(f'{mode} at {RATE:g} Hz: {c}; late {100 * late_share:.2f} %, achieved '
+          f'{achieved:.1f} Hz, drive {d["drive_min_v"]}..{d["drive_max_v"]} V, '
+          f'latency ms {lat}, tick lag ms {lag}, hysteresis % {h}, '
+          f'load {os.getloadavg()}')
+    # Exact, whatever the timing: the plant integrated every grid interval of the run...
+    assert c['steps'] == steps
+    # ...published a sample at each tick (grid points a late tick skipped are counted)...
+    assert c['samples'] + c['missed_ticks'] == steps + 1
+    # ...and judged each published sample but the last exactly once.
+    assert c['in_time_commands'] + c['late_commands'] == c['samples'] - 1
+    assert c['rejected_commands'] == 0
+    # A fault is raised only with a timeout counted, and it drove the stack safe.
+    assert (c['safe_steps'] > 0) == (c['timeouts'] > 0)
+    # Bounds. Measured here under SCHED_FIFO with a load average of 10-18 from other
+    # work: 1-18 % late, p50 latency 0.3-1.0 ms (docs/performance.md). Before the fix
+    # 94-99.8 % were late: a majority late is that kind of systematic fault. Jitter below
+    # it does not change the loop: the gains keep >= 55 deg of phase margin even with
+    # every command a period late (pi_controller.REALTIME_GAINS).
+    assert late_share < 0.5, late_share
+    assert achieved > 0.8 * RATE
+    assert 0.0 < lat['p50'] <= lat['p99'] < math.inf
+    # The drive stays inside the PI's output limits (Section 3.6: -20...+150 V).
+    u_min, u_max = float(d['drive_min_v']), float(d['drive_max_v'])
+    assert thesis.AMP_OUTPUT_MIN_V <= u_min <= u_max <= thesis.AMP_OUTPUT_MAX_V
+    # The analyzer's figure on the full cycles (cycle 0 starts from rest) that no
+    # command-timeout fault touched (a stall of the shared machine longer than
+    # command_timeout_s drives the stack to safe_voltage: that cycle is not closed loop).
+    spans = diag.fault_spans()
+    period_ns = int(1e9 / F)
+    clean = [m for m in analysis[1:]
+             if not any(a <= stamp_to_ns(m.header.stamp) and b >= stamp_to_ns(m.header.stamp)
+                        - period_ns for a, b in spans)]
+    if not clean:
+        pytest.skip(f'every full cycle had a command-timeout fault (machine too loaded): '
+                    f'{spans}')
+    # Table 5: < 3 % (the thesis measured 1.5 % with PI + feedforward at 1 Hz, Table
+    # 16; the lockstep core gives 0.14 %), the 15 um stroke (Table 16) within 10 %: on
+    # the median cycle, as a stall shorter than command_timeout_s still makes its cycle
+    # overshoot (measured once: 17.2 um) without a fault to mark it.
+    hys = sorted(m.position[1] for m in clean)
+    strokes = sorted(m.position[5] for m in clean)
+    assert all(h > 0.0 for h in hys)
+    assert statistics.median(hys) < thesis.SPEC_HYSTERESIS_PERCENT
+    assert abs(statistics.median(strokes) - STROKE) < 0.1 * STROKE
+
+
+def test_five_nodes_composed_in_real_time():
+    _check(*_run(processes=False), 'composed')
+
+
+def test_five_nodes_as_processes_in_real_time():
+    _check(*_run(processes=True), 'processes')
+
+
+# ------------------------------------------------------------- the lockstep watchdog
+
+def test_lockstep_watchdog_steps_to_safe_voltage_and_resumes():
+    """No drive for lockstep_watchdog_s of wall time: fault, safe steps, then resume."""
+    watchdog_s = 0.3
+    graph = Graph({'plant_simulator': {'running': False, 'min_subscribers': 1,
+                                       'lockstep_watchdog_s': watchdog_s,
+                                       'safe_voltage': 0.0}}, nodes=('plant_simulator',))
+    client = Client()
+    answer = [True]
+    meas = []
+    try:
+        graph.start()
+        pub = lockstep_publisher(client.node, JointState, 'drive')
+
+        def on_measurement(m):
+            t = stamp_to_ns(m.header.stamp)
+            meas.append((t, m.effort[0]))
+            if answer[0]:
+                pub.publish(joint_state(t, ('drive',), effort=(100.0,)))
+
+        lockstep_subscription(client.node, JointState, 'measurement', on_measurement)
+        diag = []
+        client.node.create_subscription(
+            DiagnosticArray, '/diagnostics',
+            lambda m: diag.extend((s.level, s.message) for s in m.status), 100)
+        assert client.spin_until(lambda: pub.get_subscription_count() > 0, 30.0)
+        assert client.set_parameters('/plant_simulator', {'running': True}) == [(True, '')]
+        assert client.spin_until(lambda: len(meas) > 200, 30.0)
+        answer[0] = False
+        n_stop = len(meas)
+        # 10 ms a safe step once the watchdog fired: wait for 30 of them.
+        assert client.spin_until(lambda: len(meas) > n_stop + 30, watchdog_s + 30.0)
+        plant = graph.composed['plant_simulator']
+        assert plant.fault == 'command timeout' and plant.counts['timeouts'] == 1
+        assert any(level == b'\x02' and msg == 'command timeout' for level, msg in diag)
+        # The stack discharged to safe_voltage: 100 V over a 2.9 kHz first-order amplifier
+        # is below 1 mV within 0.7 ms of plant time, 7 steps at 10 kHz (core/plant.py).
+        assert abs(meas[-1][1]) < 1e-3
+        # Simulated time went on, one step per sample, none skipped.
+        stamps = [t for t, _ in meas]
+        assert all(b - a == 100_000 for a, b in zip(stamps, stamps[1:]))
+        answer[0] = True
+        pub.publish(joint_state(meas[-1][0], ('drive',), effort=(100.0,)))
+        n_back = len(meas)
+        assert client.spin_until(lambda: len(meas) > n_back + 200, 30.0)
+        assert plant.fault == '' and plant.counts['timeouts'] == 1
+        safe = plant.counts['safe_steps']
+        assert 30 <= safe <= len(meas)
+    finally:
+        graph.stop()
+        client.close()
