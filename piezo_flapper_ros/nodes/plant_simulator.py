@@ -206,6 +206,8 @@ class PlantSimulator(Node):
         self._pub_ns = {}            # real time: stamp ns -> system time it was published
         self._cmd_stamp = -1         # real time: stamp of the sample the command answers
         self._drive_range = (math.inf, -math.inf)   # real time: extremes of drives taken
+        self._last_applied = 0.0
+        self._applied_step_max = 0.0
         self.started = False
         self._handover_pending = False
         self.fault = ''
@@ -472,6 +474,11 @@ class PlantSimulator(Node):
                 self.command = safe
             if self.fault:
                 self.counts['safe_steps'] += 1
+            # The largest change of the applied command between two intervals, per
+            # diagnostics message: a restart or a fault's voltage step shows here.
+            self._applied_step_max = max(self._applied_step_max,
+                                         abs(self.command - self._last_applied))
+            self._last_applied = self.command
             self._plant_step(self.command)
             self.k += 1
             self.counts['steps'] += 1
@@ -504,7 +511,9 @@ class PlantSimulator(Node):
             values += [('control_rate_hz', repr(self.rate_hz)),
                        ('drive_v', repr(float(self.command))),
                        ('drive_min_v', repr(float(self._drive_range[0]))),
-                       ('drive_max_v', repr(float(self._drive_range[1])))]
+                       ('drive_max_v', repr(float(self._drive_range[1]))),
+                       ('applied_step_max_v', repr(float(self._applied_step_max)))]
+            self._applied_step_max = 0.0
             for name, data in (('latency', self.latencies), ('tick_lag', self.tick_lags)):
                 a = np.array(data, dtype=float) * 1e-9
                 qs = np.percentile(a, (50, 90, 99, 100)) if a.size else [math.nan] * 4
