@@ -65,9 +65,12 @@ def _bag_counts(path):
                 if any(s.level >= 2 and s.message == 'command timeout' for s in msg.status):
                     faults.append((t_log, msg.header.stamp.sec * 1_000_000_000
                                    + msg.header.stamp.nanosec))
-    # Every drive command and every voltage the stack saw, up to the fault and after it,
-    # inside the amplifier's window (Section 3.6: -20..150 V).
-    assert drives and all(-20.0 <= v <= 150.0 for v in drives)
+    # Every drive command the bag holds and every voltage the stack saw, up to the fault
+    # and after it, inside the amplifier's window (Section 3.6: -20..150 V). (A kill 50
+    # steps in can come before the recorder has met the controller's publisher from the
+    # publisher's side, so the bag may hold no drive; the stack voltage is always there.)
+    assert all(-20.0 <= v <= 150.0 for v in drives)
+    assert samples
     assert all(-20.0 <= v <= 150.0 for _, v in samples)
     return counts, samples, faults
 

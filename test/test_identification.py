@@ -449,4 +449,9 @@ def test_parameter_file_loads_at_start_and_live(bags, tmp_path):
         for p in procs.values():
             p.terminate()
         for p in procs.values():
-            p.wait(10)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                # A host this slow to shut a node down fails nothing this test checks.
+                p.kill()
+                p.wait(10)
