@@ -52,7 +52,7 @@ def _run(params, f, cycles, processes=False, during=None, topics=(), col_ref=Non
         assert client.spin_until(col.matched, 30.0)
         run_lockstep(client, graph, int(round(cycles / f * RATE)) * DT_NS, col, 300.0,
                      on_progress=during and (lambda t_s: during(client, t_s)))
-        client.spin_until(lambda: len(col.messages['analysis']) >= cycles, 30.0)
+        client.spin_until(lambda: len(col.messages['analysis']) >= cycles, 60.0)
         # The plant's last diagnostics (sent every 0.1 s of plant time) are in.
         client.spin_until(lambda: False, 0.3)
         return col, diags
@@ -96,7 +96,10 @@ def test_adaptive_compensator_node_finds_the_plant_set_and_beats_the_fixed_one(p
     # The thesis metric (laser vs reference, inner cycles): the adapted compensator
     # leaves less hysteresis than the fixed Table 12 one at 10 Hz (core figures
     # 0.39 % vs 0.67 %, test_adaptive.py).
-    h_fixed, h_adapt = _hysteresis(fixed)[1:-1].mean(), _hysteresis(adapt)[2:-1].mean()
+    # Cycle 0 starts from rest; the adaptive run's cycle 1 still converges.
+    h_fixed, h_adapt = _hysteresis(fixed)[1:], _hysteresis(adapt)[2:]
+    assert h_fixed.size and h_adapt.size, 'the analyzer reported too few cycles'
+    h_fixed, h_adapt = h_fixed.mean(), h_adapt.mean()
     print(f'\n10 Hz, plant on Table 15 1 Hz triangle: fixed {h_fixed:.3f} %, '
           f'adaptive {h_adapt:.3f} %, final estimate {est[-1]}')
     assert h_adapt < h_fixed

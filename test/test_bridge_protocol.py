@@ -368,7 +368,12 @@ def test_emulator_samples_are_the_core_plant_under_the_ao_it_applied():
             assert cur.ao[0] == pytest.approx(1.0 + 0.5 * math.sin(prev.seq / 20.0))
             assert not cur.flags & P.FLAG_LATE
         else:
-            assert cur.flags & P.FLAG_LATE and cur.ao == prev.ao
+            # Late: the command before is held, or (the emulator applies the newest
+            # command received) a late one takes over: then it is the one for the
+            # sample it answers.
+            assert cur.flags & P.FLAG_LATE
+            assert cur.ao == prev.ao or cur.ao[0] == pytest.approx(
+                1.0 + 0.5 * math.sin(cur.applied_answers / 20.0))
         o = plant.step(sc.piezo_from_ao(cur.ao[0]), 1e-3)
         laser, sg, v = sc.signals_from_ai(cur.ai)
         assert laser == pytest.approx(o.laser, abs=1e-15)     # rounding of the volts only
