@@ -24,6 +24,8 @@ import yaml
 
 from .nodes.common import make_executor
 
+# A service request unanswered this long is sent again on a new client entity (Client._call).
+RESEND_AFTER_S = 5.0
 NODES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator', 'pi_controller',
          'hysteresis_analyzer')
 
@@ -306,16 +308,27 @@ class Client:
         return True
 
     def _call(self, srv_type, service, request, timeout):
+        deadline = time.monotonic() + timeout
         key = (srv_type, service)
         cli = self._clients.get(key)
         if cli is None:
             cli = self._clients[key] = self.node.create_client(srv_type, service)
         if not self.spin_until(cli.service_is_ready, timeout):
             raise TimeoutError(f'service {service} not available within {timeout} s')
-        future = cli.call_async(request)
-        if not self.spin_until(future.done, timeout):
-            raise TimeoutError(f'service {service} did not answer within {timeout} s')
-        return future.result()
+        while True:
+            future = cli.call_async(request)
+            left = deadline - time.monotonic()
+            if self.spin_until(future.done, min(left, RESEND_AFTER_S)):
+                return future.result()
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f'service {service} did not answer within {timeout} s')
+            # A server SIGKILLed and started again under the same name: its old endpoints
+            # linger in discovery, and a request this client sent while matched only to
+            # them is never answered. A new client entity matches the live server
+            # (ros2cli makes one per call). The services used here are idempotent.
+            self.node.destroy_client(cli)
+            cli = self._clients[key] = self.node.create_client(srv_type, service)
+            self.spin_until(cli.service_is_ready, max(0.0, deadline - time.monotonic()))
 
     def set_parameters(self, node_fq, values, timeout=10.0):
         """Set parameters like `ros2 param set`: returns [(successful, reason)] per value."""

@@ -5,12 +5,18 @@ test_adaptive.py and test_drive_select.py; here the same code runs behind the no
 topics and parameters, composed and as processes.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.bouc_wen import NAMED_SETS
+from piezo_flapper_ros.core.loop import simulate
+from piezo_flapper_ros.core.metrics import inner_mean
+from piezo_flapper_ros.core.plant import PlantParams
+from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
 from piezo_flapper_ros.nodes.common import stamp_to_ns
 
@@ -171,3 +177,50 @@ def test_auto_drive_picks_the_thesis_amplifier_without_a_voltage_step(f, mode, h
     print(f'\n{f} Hz auto drive: {st["drive_mode"]}, {st["handovers"]} hand-over(s), '
           f'largest hand-over step {float(st["handover_max_step_v"]):.4f} V, '
           f'drive estimate {float(st["drive_f_hz"]):.2f} Hz')
+
+
+def _laser(col):
+    seen = {}
+    for m in col.messages['measurement']:
+        seen.setdefault(stamp_to_ns(m.header.stamp), m.position[list(m.name).index('laser')])
+    return np.array([seen[k] for k in sorted(seen)])
+
+
+# 100 Hz on the rate-dependent plant, laser and analysis on every 10 kHz step (as the
+# beyond_100hz_* scenarios).
+_FAST = {'rate_dependent': True, 'laser_rate_hz': 0.0}
+
+
+def _fast_params(cycles, compensator):
+    params = _params(100.0, cycles, compensator=compensator, plant=_FAST)
+    params['hysteresis_analyzer']['sample_rate_hz'] = 0.0
+    return params
+
+
+def test_preview_in_the_compensator_node_equals_the_core_loop():
+    # lead_periods on the node and in core.loop.simulate are one code path
+    # (ReferencePreview): the fixed compensator's graph run equals the core run to the bit.
+    cycles = 4
+    col, _ = _run(_fast_params(cycles, {'lead_periods': 1.0}), 100.0, cycles)
+    ref = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=100.0,
+                         cycles=cycles)
+    core = simulate(ref, RATE, 'pi_feedforward', replace(PlantParams(), **_FAST),
+                    lead_periods=1.0)
+    assert np.array_equal(_laser(col), core.laser)
+    plain = simulate(ref, RATE, 'pi_feedforward', replace(PlantParams(), **_FAST))
+    assert not np.array_equal(plain.laser, core.laser)
+
+
+def test_adaptive_compensator_with_preview_holds_100hz_below_1_percent():
+    # Issue 10's claim at 100 Hz over the graph, against the thesis's fixed setup.
+    cycles = 10
+    fixed, _ = _run(_fast_params(cycles, {}), 100.0, cycles)
+    adaptive, _ = _run(_fast_params(cycles, {'adaptive': True, 'lead_periods': 1.0}),
+                       100.0, cycles, topics=('compensator_estimate',))
+    h_fixed, h_adapt = inner_mean(_hysteresis(fixed)), inner_mean(_hysteresis(adaptive))
+    print(f'\n100 Hz: fixed {h_fixed:.3f} %, adaptive + preview {h_adapt:.3f} % '
+          f'(per cycle {np.round(_hysteresis(adaptive), 2)})')
+    assert h_fixed > thesis.SPEC_HYSTERESIS_PERCENT
+    assert h_adapt <= 1.0
+    assert all(d > 2 * a * b / (b + c) for a, b, c, d in
+               (m.position[:4] for m in adaptive.messages['compensator_estimate']))

@@ -9,11 +9,12 @@ from dataclasses import replace
 import math
 
 from hypothesis import given, settings, strategies as st
+import numpy as np
 import pytest
 
 from piezo_flapper_ros.core import bouc_wen as bw
 from piezo_flapper_ros.core.bouc_wen import BoucWen, BoucWenParams
-from piezo_flapper_ros.core.compensator import InverseBoucWen
+from piezo_flapper_ros.core.compensator import InverseBoucWen, ReferencePreview
 from piezo_flapper_ros.core.plant import PlantParams
 
 P12 = BoucWenParams()
@@ -131,3 +132,30 @@ def test_non_finite_reference_is_refused_and_state_kept():
         with pytest.raises(ValueError, match='non-finite'):
             comp.step(bad)
     assert (comp.v, comp.h) == (v, h)
+
+
+def test_preview_is_exact_on_a_quadratic_and_passes_through_at_lead_zero():
+    q = [1e-6 + 2e-7 * k - 3e-9 * k * k for k in range(12)]
+    for lead in (0.5, 1.0, 2.0):
+        pre = ReferencePreview(lead)
+        got = [pre.step(y) for y in q]
+        k = np.arange(12) + lead
+        want = 1e-6 + 2e-7 * k - 3e-9 * k * k
+        np.testing.assert_allclose(got[2:], want[2:], rtol=0, atol=1e-18)
+    off = ReferencePreview(0.0)
+    assert [off.step(y) for y in q] == q
+
+
+def test_preview_error_on_a_sine_within_its_third_order_bound():
+    # The bound in ReferencePreview's docstring: a (2 pi f T)^3 lead(lead+1)(lead+2)/6.
+    a, f, T, lead = 7.5e-6, 100.0, 1e-4, 1.0
+    t = np.arange(400) * T
+    y = a * np.sin(2 * np.pi * f * t)
+    pre = ReferencePreview(lead)
+    got = np.array([pre.step(v) for v in y])
+    want = a * np.sin(2 * np.pi * f * (t + lead * T))
+    err = np.abs(got - want)[2:].max()
+    bound = a * (2 * np.pi * f * T) ** 3 * lead * (lead + 1) * (lead + 2) / 6
+    assert err <= bound and err > 0.1 * bound
+    # ...while not predicting is off by the whole period's travel, 0.063 a.
+    assert np.abs(y - want)[2:].max() > 50 * bound

@@ -50,7 +50,7 @@ checks: []
 
 def _bag_counts(path):
     """Per-topic message counts read back from the bag, plant samples, fault diagnostics."""
-    counts, samples, faults = {}, [], []
+    counts, samples, faults, clears = {}, [], [], []
     drives = []
     with open_bag(path) as bag:
         for topic, msgtype, t_log, raw in bag.messages():
@@ -62,9 +62,11 @@ def _bag_counts(path):
                 drives.append(decode_joint_state(raw)[3][0])
             elif topic == '/diagnostics':
                 msg = bag.deserialize(raw, msgtype)
+                stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
                 if any(s.level >= 2 and s.message == 'command timeout' for s in msg.status):
-                    faults.append((t_log, msg.header.stamp.sec * 1_000_000_000
-                                   + msg.header.stamp.nanosec))
+                    faults.append((t_log, stamp))
+                elif faults and all(s.level == 0 for s in msg.status):
+                    clears.append(stamp)
     # Every drive command the bag holds and every voltage the stack saw, up to the fault
     # and after it, inside the amplifier's window (Section 3.6: -20..150 V). (A kill 50
     # steps in can come before the recorder has met the controller's publisher from the
@@ -72,7 +74,7 @@ def _bag_counts(path):
     assert all(-20.0 <= v <= 150.0 for v in drives)
     assert samples
     assert all(-20.0 <= v <= 150.0 for _, v in samples)
-    return counts, samples, faults
+    return counts, samples, faults, clears
 
 
 def _run_and_kill(tmp_path, node):
@@ -108,7 +110,7 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
     assert died.t_sim_s >= KILL_AT_S and 'closed' in line
     assert os.path.exists(os.path.join(os.path.dirname(died.bag), 'fault.json'))
     # Nothing the recorder received is missing from the bag (its counters vs read back).
-    counts, samples, faults = _bag_counts(died.bag)
+    counts, samples, faults, clears = _bag_counts(died.bag)
     received = died.recorder['received']
     assert {t: counts.get(t, 0) for t in received} == received
     assert sum(counts.values()) == died.recorder['written']
@@ -135,10 +137,20 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
         # measurement reports reaches it (the amplifier's ~kHz bandwidth settles it
         # within a few 0.1 ms steps, docs/model.md).
         t_fault = faults[0][1]
-        after = [v for s, v in samples if s > t_fault]
-        assert after and abs(after[-1] - SAFE_V) <= SAFE_VOLTAGE_TOL_V
         before = [v for s, v in samples if s <= t_fault]
         assert abs(before[-1] - SAFE_V) > 1.0      # it was driven elsewhere before
+        # A drive still in flight at the kill may land after the fault and clear it (the
+        # first drive back does, by design); the safe steps are the samples until then.
+        t_clear = next((c for c in clears if c > t_fault), None)
+        safe = [v for s, v in samples if s > t_fault and (t_clear is None or s <= t_clear)]
+        assert safe
+        if t_clear is None:
+            assert abs(safe[-1] - SAFE_V) <= SAFE_VOLTAGE_TOL_V
+        else:
+            # Cut short: the first safe step still took most of the way (one 0.1 ms step
+            # of the ~2.6 kHz amplifier covers ~80 % of the gap).
+            print(f'{node}: a late drive cleared the fault after {len(safe)} safe steps')
+            assert abs(SAFE_V - safe[0]) < 0.5 * abs(SAFE_V - before[-1])
     else:
         # Analyzer: not in the loop, which ran on; plant: nothing left to fault.
         assert not faults

@@ -1,7 +1,7 @@
 # Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
 # Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
 # 16's reference), 3 cycles at 0.05 Hz, PI + the adaptive compensator (RLS re-identification of
-# A, B, C from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. At
+# A, B, C from the strain gauge, seeded with Table 12; core/adaptive.py; inverting the reference one control period ahead), voltage amplifier. At
 # 0.05 Hz the run is 60 s long: it runs at 1 kHz with the 1 kHz gains
 # (pi_controller.REALTIME_GAINS[1000]: kp 1e6, ki 1.5e9) and the estimator lag for 1 kHz
 # (settings_for_plant(PlantParams(), 1000).lag_s = 0), 3 cycles (one inner). Issue 10's claim:
@@ -11,7 +11,7 @@ reproduces: Issue 10; Table 16 reference at 0.05 Hz, adaptive
 description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
   to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
   16''s reference), 3 cycles at 0.05 Hz, PI + the adaptive compensator (RLS re-identification of A, B,
-  C from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. At 0.05 Hz the
+  C from the strain gauge, seeded with Table 12; core/adaptive.py; inverting the reference one control period ahead), voltage amplifier. At 0.05 Hz the
   run is 60 s long: it runs at 1 kHz with the 1 kHz gains (pi_controller.REALTIME_GAINS[1000]: kp 1e6,
   ki 1.5e9) and the estimator lag for 1 kHz (settings_for_plant(PlantParams(), 1000).lag_s = 0), 3 cycles
   (one inner). Issue 10''s claim: below 1 % hysteresis.'
@@ -35,6 +35,9 @@ nodes:
     rate_dependent: true
   bouc_wen_compensator:
     adaptive: true
+    # Invert the reference one control period ahead: the drive is held over one period
+    # (ReferencePreview, core/compensator.py).
+    lead_periods: 1.0
     adaptive_lag_s: 0.0
 analysis:
   kind: cycles

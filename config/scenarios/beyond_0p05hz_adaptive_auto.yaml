@@ -1,6 +1,6 @@
 # Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
 # Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
-# 16's reference), 3 cycles at 0.05 Hz, PI + the adaptive compensator + amplifier_mode auto
+# 16's reference), 3 cycles at 0.05 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto
 # (voltage drive below, charge drive above a 10 Hz crossover of the drive frequency, bumpless
 # hand-over; core/drive_select.py). At 0.05 Hz the run is 60 s long: it runs at 1 kHz with the 1
 # kHz gains (pi_controller.REALTIME_GAINS[1000]: kp 1e6, ki 1.5e9) and the estimator lag for 1
@@ -10,7 +10,7 @@ name: beyond_0p05hz_adaptive_auto
 reproduces: Issue 10; Table 16 reference at 0.05 Hz, adaptive + auto drive
 description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
   to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
-  16''s reference), 3 cycles at 0.05 Hz, PI + the adaptive compensator + amplifier_mode auto (voltage
+  16''s reference), 3 cycles at 0.05 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto (voltage
   drive below, charge drive above a 10 Hz crossover of the drive frequency, bumpless hand-over; core/drive_select.py).
   At 0.05 Hz the run is 60 s long: it runs at 1 kHz with the 1 kHz gains (pi_controller.REALTIME_GAINS[1000]:
   kp 1e6, ki 1.5e9) and the estimator lag for 1 kHz (settings_for_plant(PlantParams(), 1000).lag_s =
@@ -36,6 +36,9 @@ nodes:
     amplifier_mode: auto
   bouc_wen_compensator:
     adaptive: true
+    # Invert the reference one control period ahead: the drive is held over one period
+    # (ReferencePreview, core/compensator.py).
+    lead_periods: 1.0
     adaptive_lag_s: 0.0
 analysis:
   kind: cycles

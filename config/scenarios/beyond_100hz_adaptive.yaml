@@ -1,7 +1,7 @@
 # Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
 # Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
 # 16's reference), 20 cycles at 100 Hz, PI + the adaptive compensator (RLS re-identification of
-# A, B, C from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. At
+# A, B, C from the strain gauge, seeded with Table 12; core/adaptive.py; inverting the reference one control period ahead), voltage amplifier. At
 # 100 Hz the laser and the analysis take every 10 kHz step (as table17_charge_100hz), or a cycle
 # would hold 10 samples; 20 cycles, so the adaptive estimate has cycles to converge. The analysis
 # has no way to skip the first cycles: the inner mean leaves out only the first and the last, so
@@ -11,7 +11,7 @@ reproduces: Issue 10; Table 16 reference at 100 Hz, adaptive
 description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
   to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
   16''s reference), 20 cycles at 100 Hz, PI + the adaptive compensator (RLS re-identification of A, B,
-  C from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. At 100 Hz the
+  C from the strain gauge, seeded with Table 12; core/adaptive.py; inverting the reference one control period ahead), voltage amplifier. At 100 Hz the
   laser and the analysis take every 10 kHz step (as table17_charge_100hz), or a cycle would hold 10 samples;
   20 cycles, so the adaptive estimate has cycles to converge. The analysis has no way to skip the first
   cycles: the inner mean leaves out only the first and the last, so the converging cycles count in it.
@@ -35,6 +35,9 @@ nodes:
     laser_rate_hz: 0.0
   bouc_wen_compensator:
     adaptive: true
+    # Invert the reference one control period ahead: the drive is held over one period
+    # (ReferencePreview, core/compensator.py).
+    lead_periods: 1.0
   hysteresis_analyzer:
     sample_rate_hz: 0.0
 analysis:

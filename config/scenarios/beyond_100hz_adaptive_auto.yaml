@@ -1,6 +1,6 @@
 # Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
 # Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
-# 16's reference), 20 cycles at 100 Hz, PI + the adaptive compensator + amplifier_mode auto
+# 16's reference), 20 cycles at 100 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto
 # (voltage drive below, charge drive above a 10 Hz crossover of the drive frequency, bumpless
 # hand-over; core/drive_select.py). At 100 Hz the laser and the analysis take every 10 kHz step
 # (as table17_charge_100hz), or a cycle would hold 10 samples; 20 cycles, so the adaptive
@@ -11,7 +11,7 @@ name: beyond_100hz_adaptive_auto
 reproduces: Issue 10; Table 16 reference at 100 Hz, adaptive + auto drive
 description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
   to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
-  16''s reference), 20 cycles at 100 Hz, PI + the adaptive compensator + amplifier_mode auto (voltage
+  16''s reference), 20 cycles at 100 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto (voltage
   drive below, charge drive above a 10 Hz crossover of the drive frequency, bumpless hand-over; core/drive_select.py).
   At 100 Hz the laser and the analysis take every 10 kHz step (as table17_charge_100hz), or a cycle would
   hold 10 samples; 20 cycles, so the adaptive estimate has cycles to converge. The analysis has no way
@@ -37,6 +37,9 @@ nodes:
     laser_rate_hz: 0.0
   bouc_wen_compensator:
     adaptive: true
+    # Invert the reference one control period ahead: the drive is held over one period
+    # (ReferencePreview, core/compensator.py).
+    lead_periods: 1.0
   hysteresis_analyzer:
     sample_rate_hz: 0.0
 analysis:

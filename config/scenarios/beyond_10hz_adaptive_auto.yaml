@@ -1,13 +1,13 @@
 # Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
 # Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
-# 16's reference), 5 cycles at 10 Hz, PI + the adaptive compensator + amplifier_mode auto
+# 16's reference), 5 cycles at 10 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto
 # (voltage drive below, charge drive above a 10 Hz crossover of the drive frequency, bumpless
 # hand-over; core/drive_select.py). Issue 10's claim: below 1 % hysteresis.
 name: beyond_10hz_adaptive_auto
 reproduces: Issue 10; Table 16 reference at 10 Hz, adaptive + auto drive
 description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
   to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
-  16''s reference), 5 cycles at 10 Hz, PI + the adaptive compensator + amplifier_mode auto (voltage drive
+  16''s reference), 5 cycles at 10 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto (voltage drive
   below, charge drive above a 10 Hz crossover of the drive frequency, bumpless hand-over; core/drive_select.py).
   Issue 10''s claim: below 1 % hysteresis.'
 thesis:
@@ -29,6 +29,9 @@ nodes:
     amplifier_mode: auto
   bouc_wen_compensator:
     adaptive: true
+    # Invert the reference one control period ahead: the drive is held over one period
+    # (ReferencePreview, core/compensator.py).
+    lead_periods: 1.0
 analysis:
   kind: cycles
 checks:

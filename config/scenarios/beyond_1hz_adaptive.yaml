@@ -1,14 +1,14 @@
 # Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted to
 # Table 15's hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
 # 16's reference), 5 cycles at 1 Hz, PI + the adaptive compensator (RLS re-identification of A,
-# B, C from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. Issue
+# B, C from the strain gauge, seeded with Table 12; core/adaptive.py; inverting the reference one control period ahead), voltage amplifier. Issue
 # 10's claim: below 1 % hysteresis.
 name: beyond_1hz_adaptive
 reproduces: Issue 10; Table 16 reference at 1 Hz, adaptive
 description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A follows the input rate, fitted
   to Table 15''s hysteresis column; docs/beyond_thesis_plant.md), 0-15 um sine at the flapper (Table
   16''s reference), 5 cycles at 1 Hz, PI + the adaptive compensator (RLS re-identification of A, B, C
-  from the strain gauge, seeded with Table 12; core/adaptive.py), voltage amplifier. Issue 10''s claim:
+  from the strain gauge, seeded with Table 12; core/adaptive.py; inverting the reference one control period ahead), voltage amplifier. Issue 10''s claim:
   below 1 % hysteresis.'
 thesis:
   hysteresis_percent: 1.5
@@ -28,6 +28,9 @@ nodes:
     rate_dependent: true
   bouc_wen_compensator:
     adaptive: true
+    # Invert the reference one control period ahead: the drive is held over one period
+    # (ReferencePreview, core/compensator.py).
+    lead_periods: 1.0
 analysis:
   kind: cycles
 checks:

@@ -84,3 +84,41 @@ class InverseBoucWen:
         self.h = h_step(p, h0, v - v0)
         self.v = v
         return v
+
+
+class ReferencePreview:
+    """The displacement reference `lead` sample periods ahead, from its last three samples.
+
+    The drive made from the sample at t_k is held over [t_k, t_k+1), so the plant first
+    shows it at t_k+1: a feedforward that inverts y_ref(t_k) reaches the flapper one
+    period late, a phase lag of 360°·f/rate (3.6° at 100 Hz and 10 kHz) that the
+    thesis's hysteresis metric reads as a loop of sin(lag) of the range. Inverting the
+    reference one period ahead removes that part. The reference is smooth and sampled on a
+    uniform grid, so the quadratic through its last three samples (Newton backward
+    differences) predicts it to third order: for a sine of amplitude a the error is at most
+    a·(2π f T)³·lead(lead+1)(lead+2)/6, 1e-4 of a at 100 Hz, 10 kHz, lead 1, and in phase
+    with the reference, so it opens no loop. lead 0 (the thesis's compensator) passes
+    the reference through unchanged.
+    """
+
+    def __init__(self, lead=0.0):
+        self.lead = float(lead)
+        self._last = []
+
+    def reset(self):
+        self._last = []
+
+    def step(self, y_ref):
+        """Return the reference predicted `lead` periods after this sample (metres)."""
+        last = self._last
+        last.append(float(y_ref))
+        if len(last) > 3:
+            del last[0]
+        s = self.lead
+        if s == 0.0 or len(last) < 2:
+            return float(y_ref)
+        d1 = last[-1] - last[-2]
+        if len(last) < 3:
+            return last[-1] + s * d1
+        d2 = last[-1] - 2.0 * last[-2] + last[-3]
+        return last[-1] + s * d1 + 0.5 * s * (s + 1.0) * d2

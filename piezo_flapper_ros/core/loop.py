@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from .adaptive import AdaptiveInverseBoucWen, AdaptiveSettings, settings_for_plant
-from .compensator import InverseBoucWen
+from .compensator import InverseBoucWen, ReferencePreview
 from .pi import PIController, PIGains
 from .plant import Plant
 
@@ -110,7 +110,8 @@ class RunRecord:
 
 
 def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains=None,
-             compensator_params=None, duration=None, adaptive=None, plant_changes=()):
+             compensator_params=None, duration=None, adaptive=None, plant_changes=(),
+             lead_periods=0.0):
     """Run the loop in process, with the same step order the node graph uses.
 
     Step k: the plant's sample at t_k (strain gauge) and the reference at t_k give the
@@ -122,19 +123,29 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     strain gauge at t_k before making the feedforward at t_k, and RunRecord.estimate
     holds the (A, B, C) it used. ``plant_changes``: (t_s, PlantParams) pairs, each
     applied with Plant.set_params at the first step with t_k >= t_s (a live change).
+    ``lead_periods``: the compensator inverts the reference this many periods ahead
+    (ReferencePreview; the compensator node's `lead_periods`).
     """
-    if adaptive is not None and adaptive is not False:
-        return _simulate_adaptive(reference, rate_hz, mode, plant_params, gains,
-                                  compensator_params, duration, adaptive, plant_changes)
+    is_adaptive = adaptive is not None and adaptive is not False
+    need_ff = mode in ('feedforward', 'pi_feedforward')
+    if is_adaptive and not need_ff:
+        raise ValueError('adaptive needs a feedforward mode (feedforward or pi_feedforward)')
     plant = Plant(plant_params)
     p = plant.params
     changes = sorted(plant_changes, key=lambda c: c[0])
     ctrl = LoopController(gains, mode)
-    need_ff = mode in ('feedforward', 'pi_feedforward')
+    g = ctrl.pi.gains
     comp = None
-    if need_ff:
+    if is_adaptive:
+        settings = adaptive
+        if not isinstance(adaptive, AdaptiveSettings):
+            settings = settings_for_plant(p, rate_hz)
+        comp = AdaptiveInverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
+                                      g.u_min, g.u_max, settings)
+    elif need_ff:
         comp = InverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
-                              ctrl.pi.gains.u_min, ctrl.pi.gains.u_max)
+                              g.u_min, g.u_max)
+    preview = ReferencePreview(lead_periods)
     dt = 1.0 / rate_hz
     # The nodes pair messages by integer-nanosecond stamps and take the controller's dt
     # from them: do the same so this run and a lockstep graph run agree to the bit.
@@ -143,54 +154,25 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     duration = reference.duration if duration is None else duration
     n = int(round(duration * rate_hz)) + 1
     rows = np.full((n, 8), np.nan)
+    est = np.empty((n, 3)) if is_adaptive else None
     out = plant.output
     for k in range(n):
         t = k * dt_ns * 1e-9
         r = float(reference.value(t))
-        ff = comp.step(r) if need_ff else math.nan
+        ff = math.nan
+        if need_ff:
+            if is_adaptive:
+                comp.observe(out.v_piezo, out.strain_gauge, dt_ctrl)
+            ff = comp.step(preview.step(r))
         if mode == 'open_loop':
             u = ctrl.step(dt_ctrl, ref_voltage=r)
         else:
             u = ctrl.step(dt_ctrl, ref_displacement=r, feedforward=ff,
                           feedback=out.strain_gauge)
+        if is_adaptive:
+            q = comp.params
+            est[k] = (q.A, q.B, q.C)
         rows[k] = (t, r, ff, u, out.v_piezo, out.strain_gauge, out.laser, out.x_flapper)
-        while changes and t >= changes[0][0]:
-            plant.set_params(changes.pop(0)[1])
-        out = plant.step(u, dt)
-    return RunRecord(*(rows[:, i].copy() for i in range(8)))
-
-
-def _simulate_adaptive(reference, rate_hz, mode, plant_params, gains, compensator_params,
-                       duration, adaptive, plant_changes):
-    if mode not in ('feedforward', 'pi_feedforward'):
-        raise ValueError('adaptive needs a feedforward mode (feedforward or pi_feedforward)')
-    plant = Plant(plant_params)
-    p = plant.params
-    changes = sorted(plant_changes, key=lambda c: c[0])
-    settings = adaptive
-    if not isinstance(adaptive, AdaptiveSettings):
-        settings = settings_for_plant(p, rate_hz)
-    g = gains or PIGains()
-    comp = AdaptiveInverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
-                                  g.u_min, g.u_max, settings)
-    ctrl = LoopController(gains, mode, adaptive=comp)
-    dt = 1.0 / rate_hz
-    dt_ns = int(round(1e9 / rate_hz))
-    dt_ctrl = dt_ns * 1e-9
-    duration = reference.duration if duration is None else duration
-    n = int(round(duration * rate_hz)) + 1
-    rows = np.full((n, 8), np.nan)
-    est = np.empty((n, 3))
-    out = plant.output
-    for k in range(n):
-        t = k * dt_ns * 1e-9
-        r = float(reference.value(t))
-        u = ctrl.step(dt_ctrl, ref_displacement=r, feedback=out.strain_gauge,
-                      v_piezo=out.v_piezo)
-        q = comp.params
-        est[k] = (q.A, q.B, q.C)
-        rows[k] = (t, r, ctrl.feedforward, u, out.v_piezo, out.strain_gauge, out.laser,
-                   out.x_flapper)
         while changes and t >= changes[0][0]:
             plant.set_params(changes.pop(0)[1])
         out = plant.step(u, dt)

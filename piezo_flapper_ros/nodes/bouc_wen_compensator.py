@@ -1,7 +1,8 @@
 """bouc_wen_compensator: inverse Bouc-Wen feedforward voltage for each displacement reference.
 
 Subscribes `reference` (position, m), publishes `feedforward` stamped like the reference:
-position = the displacement it inverted (m), effort = the voltage (V). The model's state
+position = the displacement it inverted (m; the reference, or with `lead_periods` > 0 its
+prediction that many periods ahead), effort = the voltage (V). The model's state
 carries over a live parameter change, so retuning A, B, C or d does not jump the output;
 a change that breaks invertibility (d > 2AB/(B+C)) is refused with that reason.
 
@@ -30,7 +31,7 @@ from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockste
 from .plant_simulator import MODEL_SPECS
 from ..core.adaptive import AdaptiveInverseBoucWen, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
-from ..core.compensator import InverseBoucWen
+from ..core.compensator import InverseBoucWen, ReferencePreview
 from ..core.plant import PlantParams
 
 _P = PlantParams()
@@ -43,7 +44,11 @@ SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen
     Param('stroke_gain', _P.stroke_gain, 'Flapper-point metres per metre of free stroke '
           '(coupling x lever)', 'm/m', 'Section 3.5.2 x Table 13: 0.685 x 0.8', min=1e-3,
           max=10.0),
-    # Beyond the thesis (issue 10): online re-identification of A, B, C.
+    # Beyond the thesis (issue 10): preview of one hold period, online re-identification.
+    Param('lead_periods', 0.0, 'Invert the reference this many control periods ahead '
+          '(quadratic prediction from its last three samples; 1 cancels the hold of the '
+          'drive over one period; 0: the thesis\'s compensator)', 'control periods',
+          'core/compensator.py ReferencePreview', min=0.0, max=3.0),
     Param('adaptive', False, 'Re-identify A, B, C online from the measurement (recursive '
           'least squares; the bouc_wen_* parameters are the seed)', '', 'core/adaptive.py'),
     Param('adaptive_frozen', False, 'Hold the adaptive estimate where it is', '', ''),
@@ -92,6 +97,7 @@ class BoucWenCompensator(Node):
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
         v = self.params.values
         self.inverse = self._make_inverse(v)
+        self.preview = ReferencePreview(v['lead_periods'])
         self.last_ns = None
         self.sent = {}          # stamp ns -> feedforward message, the last few
         self.guard = InputGuard(self)
@@ -161,6 +167,7 @@ class BoucWenCompensator(Node):
             inv.set_params(compensator_params(v))
         inv.stroke_gain = v['stroke_gain']
         inv.v_min, inv.v_max = v['v_min'], v['v_max']
+        self.preview.lead = v['lead_periods']
 
     @property
     def adaptive(self):
@@ -237,6 +244,7 @@ class BoucWenCompensator(Node):
             self._send(t_ns, y)
 
     def _send(self, t_ns, y):
+        y = self.preview.step(y)
         v = self.inverse.step(y)
         msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
         self.sent[t_ns] = msg

@@ -248,19 +248,24 @@ def run_node(node_cls, args=None):
     Its --params-file files are checked first (nodes/params_file.py): a missing or
     unparsable file, or a key, type, range or choice the node does not declare, ends the
     process before it spins with one line on stderr and exit status 2 (docs/faults.md).
+    SIGINT and SIGTERM end the spin through nodes/shutdown.py, not rclpy's handlers,
+    whose shutdown from another thread could raise or be lost mid-wait.
     """
     import sys
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
     from .params_file import Check, ParamsFileError
+    from .shutdown import ShutdownSignals
     label = node_cls.__module__.rsplit('.', 1)[-1]
     if label == '__main__':     # python -m piezo_flapper_ros.nodes.<node>
         import os
         label = os.path.splitext(os.path.basename(sys.argv[0]))[0]
+    signals = ShutdownSignals()
     try:
         check = Check(sys.argv if args is None else args)
-        rclpy.init(args=args)
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except ParamsFileError as e:
         print(f'{label}: {e}', file=sys.stderr)
         sys.exit(2)
@@ -272,9 +277,10 @@ def run_node(node_cls, args=None):
         with check.constructing():
             node = node_cls()
         check.finish(node)
+        signals.attach(node)
         executor = make_executor()
         executor.add_node(node)
-        executor.spin()
+        signals.spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, ParameterException) as e:
@@ -287,3 +293,4 @@ def run_node(node_cls, args=None):
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        signals.close()
