@@ -267,3 +267,30 @@ def test_check_value_follows_rclpy_range_rules():
 ])
 def test_only_ros_args_params_files_are_read(argv, files):
     assert pf.ros_args_files(argv) == files
+
+
+def _node_specs(node):
+    import importlib
+    mod = importlib.import_module(f'piezo_flapper_ros.nodes.{node}')
+    if node == 'plant_simulator':
+        return mod.MODEL_SPECS + mod.RUN_SPECS
+    return mod.SPECS
+
+
+@pytest.mark.parametrize('node', ['plant_simulator', 'reference_generator',
+                                  'bouc_wen_compensator', 'pi_controller',
+                                  'hysteresis_analyzer', 'hardware_bridge'])
+def test_shipped_config_file_passes_the_check_for_its_node(node):
+    # config/<node>.yaml is what `--params-file` users start from: every key must be one
+    # the node declares, every value of its type and inside its range (the checker a
+    # node runs at start-up), so the file never ends a node with status 2.
+    path = os.path.join(ROOT, 'config', f'{node}.yaml')
+    specs = {s.name: s for s in _node_specs(node)}
+    check = pf.Check(['x', '--ros-args', '--params-file', path])
+    check.check_specs(f'/{node}', list(specs.values()))
+    entries = check.entries(f'/{node}')
+    assert entries
+    assert sorted(e.name for e in entries if e.name not in specs) == []
+    if node == 'hardware_bridge':
+        # Generated from the specs: every parameter, at its default.
+        assert {e.name: e.value for e in entries} == {n: s.default for n, s in specs.items()}
