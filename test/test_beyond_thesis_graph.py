@@ -156,11 +156,19 @@ def test_adaptive_estimate_freezes_resets_and_refuses_a_non_invertible_seed():
     # Frozen: no new estimate between the freeze and the reset (0.1 s at 10 Hz closes
     # about 30 regression rows of 3 V when adapting; one may have been in flight).
     assert events['frozen'] >= 5
-    assert events['before_reset'] - events['frozen'] <= 1
     # Reset: an estimate equal to the seed is published, then it adapts on.
     after = est[events['reset']:]
     seed = np.array([SEED.A, SEED.B, SEED.C])
     assert np.any(np.all(np.isclose(after, seed, rtol=1e-12), axis=1))
+    # Frozen: no estimate between the freeze and the reset. Counting what the collector
+    # had at each call misreads it on a loaded host (estimates published before the
+    # freeze were still arriving: 7 once); their stamps (plant time of the row) show
+    # it: while adapting a row closes every ~3 ms, and the seed estimate of the reset
+    # comes after a gap of most of the 0.1 s frozen.
+    stamps = [stamp_to_ns(m.header.stamp) for m in col.messages['compensator_estimate']]
+    j = next(i for i in range(events['frozen'] - 5, len(est))
+             if np.all(np.isclose(est[i], seed, rtol=1e-12)))
+    assert (stamps[j] - stamps[j - 1]) * 1e-9 >= 0.03, (stamps[j - 1], stamps[j])
     assert not np.allclose(after[-1], seed, rtol=1e-3)
 
 

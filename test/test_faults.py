@@ -138,7 +138,6 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
         # within a few 0.1 ms steps, docs/model.md).
         t_fault = faults[0][1]
         before = [v for s, v in samples if s <= t_fault]
-        assert abs(before[-1] - SAFE_V) > 1.0      # it was driven elsewhere before
         # A drive still in flight at the kill may land after the fault and clear it (the
         # first drive back does, by design); the safe steps are the samples until then.
         t_clear = next((c for c in clears if c > t_fault), None)
@@ -150,7 +149,8 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
             # Cut short: the first safe step still took most of the way (one 0.1 ms step
             # of the ~2.6 kHz amplifier covers ~80 % of the gap).
             print(f'{node}: a late drive cleared the fault after {len(safe)} safe steps')
-            assert abs(SAFE_V - safe[0]) < 0.5 * abs(SAFE_V - before[-1])
+            if abs(before[-1] - SAFE_V) > 1.0:   # the kill can find the drive near it
+                assert abs(SAFE_V - safe[0]) < 0.5 * abs(SAFE_V - before[-1])
     else:
         # Analyzer: not in the loop, which ran on; plant: nothing left to fault.
         assert not faults
@@ -200,6 +200,9 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
         k_kill = col.last_stamp_ns
         os.kill(graph.procs['pi_controller'].pid, signal.SIGKILL)
         assert client.spin_until(lambda: 'pi_controller' in graph.dead(), 10.0)
+        # What came in before the new process exists came from the old controller (the
+        # collector lags the plant: the old one may have answered steps after k_kill).
+        n_old = len(col.messages['drive'])
         graph.restart('pi_controller')
         # The plant steps at safe_voltage until the new controller answers a sample.
         assert client.spin_until(lambda: max(_collector_drives(col), default=0) > k_kill
@@ -212,16 +215,14 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
     stamps = sorted({m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
                      for m in col.messages['measurement']})
     assert stamps == [k * DT_NS for k in range(len(stamps))]
-    # The voltage step at the controller's restart: its first drive against the last
-    # one the plant applied before (the plant holds that voltage, or the safe one).
-    # The restart is where the drives resume: after the gap of the plant's own safe
-    # steps, or at the very next sample when the new controller came within the
-    # watchdog time and the plant held the step.
+    # The voltage step at the controller's restart: the new controller's first drive
+    # against the voltage the plant's stack held at the sample it answers (the held one,
+    # or the safe one after the watchdog).
     drives = _collector_drives(col)
-    ts = sorted(drives)
-    gaps = [i for i in range(1, len(ts)) if ts[i] - ts[i - 1] > DT_NS and ts[i] > k_kill]
-    cut = gaps[0] if gaps else next(i for i, t in enumerate(ts) if t > k_kill)
-    old, new = ts[:cut], ts[cut:]
+    old = sorted({m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+                  for m in col.messages['drive'][:n_old]})
+    new = sorted({m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+                  for m in col.messages['drive'][n_old:]} - set(old))
     assert old and new
     v_plant = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec: m.effort[0]
                for m in col.messages['measurement']}
