@@ -364,3 +364,42 @@ def test_rate_dependent_plant_at_10hz_adaptive_is_no_worse():
     fixed, _ = _rate_dependent(10.0, False)
     adaptive, _ = _rate_dependent(10.0, True)
     assert adaptive <= fixed + 0.1
+
+
+def test_drive_adaptive_inverse_keeps_one_estimate_per_drive_and_hands_over_its_state():
+    from piezo_flapper_ros.core.adaptive import DriveAdaptiveInverse
+    comp = DriveAdaptiveInverse(P12, GAIN, -20.0, 150.0, charge_factor=0.05)
+    assert comp.drive == 'voltage' and comp.params == P12
+    assert comp.inverses['charge'].params == replace(P12, A=P12.A * 0.05)
+    for k in range(200):
+        comp.observe(comp.v, GAIN * (P12.d * comp.v - comp.h), 1e-4)
+        comp.step(GAIN * 5e-6 * math.sin(k / 20.0) + GAIN * 5e-6)
+    v, h = comp.v, comp.h
+    assert not comp.set_drive('voltage')
+    assert comp.set_drive('charge') and comp.handovers == 1
+    # The one taking over starts where the stack is: same voltage, same state.
+    assert (comp.v, comp.h) == (v, h) and comp.params.A == P12.A * 0.05
+    comp.freeze()
+    assert all(inv.estimator.frozen for inv in comp.inverses.values())
+    comp.seed_estimate(T15)
+    assert comp.inverses['voltage'].params == T15
+    assert comp.inverses['charge'].params == replace(T15, A=T15.A * 0.05)
+    with pytest.raises(ValueError):
+        comp.set_drive('current')
+
+
+def test_adaptive_with_auto_drive_holds_100hz_below_1_percent_in_the_core():
+    # Rate-dependent plant, automatic voltage/charge drive, one period of preview (the
+    # beyond_100hz_adaptive_auto scenario in the core): the hand-over swaps to the
+    # charge estimate, which learns the narrow loop instead of re-learning the wide one.
+    ref = _sine(100.0, 20)
+    p = replace(PlantParams(), rate_dependent=True, laser_rate_hz=0.0, amplifier_mode='auto')
+    rec = loop.simulate(ref, RATE, 'pi_feedforward', p, compensator_params=P12,
+                        adaptive=True, lead_periods=1.0)
+    per = metrics.hysteresis_per_cycle(rec.t, rec.reference, rec.laser, ref.period)
+    # Measured: 0.512 % (0.83, 0.84 on voltage drive, then 0.28-1.38 %); one estimator
+    # across the hand-over gave 2.66 % with bursts of 12-14 % (docs/campaign.md).
+    assert metrics.inner_mean(per) <= 1.0
+    assert max(per) < 2.0
+    # It ended on the charge estimate: A about the plant's 5 % of the voltage loop.
+    assert rec.estimate[-1][0] < 0.2 * P12.A

@@ -153,8 +153,7 @@ def test_adaptive_estimate_freezes_resets_and_refuses_a_non_invertible_seed():
                   col_ref=col_ref)
     assert set(events) == {'frozen', 'before_reset', 'reset'}
     est = _estimates(col)
-    # Frozen: no new estimate between the freeze and the reset (0.1 s at 10 Hz closes
-    # about 30 regression rows of 3 V when adapting; one may have been in flight).
+    # Adapting before the freeze (0.1 s at 10 Hz closes about 30 regression rows of 3 V).
     assert events['frozen'] >= 5
     # Reset: an estimate equal to the seed is published, then it adapts on.
     after = est[events['reset']:]
@@ -232,3 +231,29 @@ def test_adaptive_compensator_with_preview_holds_100hz_below_1_percent():
     assert h_adapt <= 1.0
     assert all(d > 2 * a * b / (b + c) for a, b, c, d in
                (m.position[:4] for m in adaptive.messages['compensator_estimate']))
+
+
+def test_adaptive_compensator_follows_the_auto_drive_in_step():
+    # Automatic drive at 100 Hz: the plant hands over to charge drive in cycle 2 and
+    # says so in each measurement (charge_drive); the compensator swaps to its charge
+    # estimate at that sample. Bit-identical composed and as processes, and below 1 %.
+    cycles = 6
+    params = _fast_params(cycles, {'adaptive': True, 'lead_periods': 1.0})
+    params['plant_simulator']['amplifier_mode'] = 'auto'
+    a, diags = _run(params, 100.0, cycles, topics=('compensator_estimate',))
+    b, _ = _run(params, 100.0, cycles, processes=True, topics=('compensator_estimate',))
+    assert np.array_equal(_laser(a), _laser(b))
+    assert np.array_equal(_estimates(a), _estimates(b))
+    st = _plant_status(diags)
+    assert st['drive_mode'] == 'charge' and int(st['handovers']) == 1
+    charge = {stamp_to_ns(m.header.stamp): m.position[list(m.name).index('charge_drive')]
+              for m in a.messages['measurement']}
+    t_hand = min(k for k, c in charge.items() if c == 1.0)
+    # The estimate in use after the hand-over is the charge one: about 5 % of the loop.
+    est = [(stamp_to_ns(m.header.stamp), m.position[0])
+           for m in a.messages['compensator_estimate']]
+    assert all(A < 0.2 * SEED.A for t, A in est if t >= t_hand)
+    assert any(A > 0.5 * SEED.A for t, A in est if t < t_hand)
+    h = _hysteresis(a)
+    print(f'\n100 Hz auto drive: hand-over at {t_hand * 1e-9:.4f} s, per cycle {np.round(h, 2)}')
+    assert inner_mean(h) <= 1.0

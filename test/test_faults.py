@@ -141,16 +141,18 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
         # A drive still in flight at the kill may land after the fault and clear it (the
         # first drive back does, by design); the safe steps are the samples until then.
         t_clear = next((c for c in clears if c > t_fault), None)
-        safe = [v for s, v in samples if s > t_fault and (t_clear is None or s <= t_clear)]
+        safe = [v for s, v in sorted(dict(samples).items())
+                if s > t_fault and (t_clear is None or s <= t_clear)]
         assert safe
-        if t_clear is None:
-            assert abs(safe[-1] - SAFE_V) <= SAFE_VOLTAGE_TOL_V
-        else:
-            # Cut short: the first safe step still took most of the way (one 0.1 ms step
-            # of the ~2.6 kHz amplifier covers ~80 % of the gap).
-            print(f'{node}: a late drive cleared the fault after {len(safe)} safe steps')
-            if abs(before[-1] - SAFE_V) > 1.0:   # the kill can find the drive near it
-                assert abs(SAFE_V - safe[0]) < 0.5 * abs(SAFE_V - before[-1])
+        # Every safe step closes most of what is left to safe_voltage (one 0.1 ms step of
+        # the ~2.6 kHz amplifier covers ~80 %); how many the bag holds depends on when
+        # the runner closed it (10 ms of wall time per safe step).
+        gaps = [abs(SAFE_V - v) for v in [before[-1]] + safe]
+        assert all(b <= 0.5 * a + SAFE_VOLTAGE_TOL_V for a, b in zip(gaps, gaps[1:])), gaps
+        if t_clear is None and len(safe) >= 5:
+            assert gaps[-1] <= SAFE_VOLTAGE_TOL_V
+        print(f'{node}: {len(safe)} safe steps in the bag'
+              + (', then a late drive cleared the fault' if t_clear else ''))
     else:
         # Analyzer: not in the loop, which ran on; plant: nothing left to fault.
         assert not faults

@@ -129,7 +129,8 @@ def test_malformed_messages_mid_run_change_nothing():
     seen = {}
     for m in col.messages['measurement']:
         # Only the plant's own samples: the attacker's share the topic.
-        well_formed = len(m.position) == 2 and all(map(math.isfinite, m.position))
+        well_formed = (list(m.name) == ['strain_gauge', 'laser', 'charge_drive']
+                       and len(m.position) == 3 and all(map(math.isfinite, m.position)))
         if well_formed and (_ns(m), tuple(m.position)) not in forged:
             seen.setdefault(_ns(m), m.position[1])
     laser = np.array([seen[k] for k in sorted(seen)])

@@ -20,7 +20,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
 thesis:
   hysteresis_percent: 1.8
 control_rate_hz: 10000.0
-quick: false
+quick: true
 nodes:
   reference_generator:
     kind: sine

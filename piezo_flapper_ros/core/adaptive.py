@@ -197,6 +197,11 @@ class RecursiveBoucWen:
         self.frozen = bool(frozen)
         self._block = None
 
+    def restart_data(self):
+        """Forget the open block and the observer (data resumes after a gap); keep the estimate."""
+        self._block = None
+        self._v_last = None
+
     def set_settings(self, settings):
         """Change settings live; a new margin re-projects the current estimate."""
         bad = settings.problems()
@@ -367,3 +372,110 @@ class AdaptiveInverseBoucWen(InverseBoucWen):
         """Seed the estimator with params and use them now."""
         self.estimator.seed(params)
         self.set_params(self.estimator.params)
+
+
+DRIVES = ('voltage', 'charge')
+
+
+def charge_seed(params, charge_factor):
+    """The charge-drive seed: params with A scaled by charge_factor (loop width ∝ A)."""
+    return replace(params, A=params.A * charge_factor)
+
+
+class DriveAdaptiveInverse:
+    """One AdaptiveInverseBoucWen per amplifier drive, swapped at a hand-over.
+
+    Charge drive cuts the stack's hysteresis to a fraction of voltage drive's (the plant's
+    charge_hysteresis_factor κ = 0.05, docs/model.md §6, Table 17). A single estimator
+    carried across the hand-over inverted the wide voltage-drive loop on a nearly linear
+    stack for cycles (14 % hysteresis cycles at 100 Hz) and then, B and C barely
+    excited, wandered near the invertibility margin (bursts of 12 %): 2.91 % over 20
+    cycles at 100 Hz (docs/campaign.md). Here each drive has its own estimate, the charge
+    one seeded with A scaled by `charge_factor`; the one taking over starts from the
+    other's state (v, ĥ): the stack voltage and displacement are continuous at the
+    hand-over, so is y = d·v − ĥ. The idle estimate keeps what it learnt and resumes
+    with a fresh block (restart_data) when its drive comes back.
+    """
+
+    def __init__(self, params=None, stroke_gain=1.0, v_min=-20.0, v_max=150.0,
+                 settings=None, charge_factor=0.05, drive='voltage'):
+        if drive not in DRIVES:
+            raise ValueError(f'drive must be one of {", ".join(DRIVES)}')
+        if not 0.0 < charge_factor <= 1.0:
+            raise ValueError('charge_factor must be in (0, 1]')
+        params = params or BoucWenParams()
+        self.charge_factor = float(charge_factor)
+        self.inverses = {
+            'voltage': AdaptiveInverseBoucWen(params, stroke_gain, v_min, v_max, settings),
+            'charge': AdaptiveInverseBoucWen(charge_seed(params, charge_factor), stroke_gain,
+                                             v_min, v_max, settings)}
+        self.drive = drive
+        self.handovers = 0
+
+    @property
+    def active(self):
+        return self.inverses[self.drive]
+
+    def set_drive(self, drive):
+        """Use drive's estimate from the next step on; True when it changed."""
+        if drive not in DRIVES:
+            raise ValueError(f'drive must be one of {", ".join(DRIVES)}')
+        if drive == self.drive:
+            return False
+        old, new = self.active, self.inverses[drive]
+        new.reset(old.v, old.h)
+        new.estimator.restart_data()
+        self.drive = drive
+        self.handovers += 1
+        return True
+
+    # The compensator interface, on the active drive's inverse.
+    def observe(self, v_piezo, y, dt=None):
+        return self.active.observe(v_piezo, y, dt)
+
+    def step(self, y_ref):
+        return self.active.step(y_ref)
+
+    def model_output(self):
+        return self.active.model_output()
+
+    def reset(self, v0=0.0, h0=0.0):
+        self.active.reset(v0, h0)
+
+    @property
+    def params(self):
+        return self.active.params
+
+    @property
+    def estimator(self):
+        return self.active.estimator
+
+    @property
+    def v(self):
+        return self.active.v
+
+    @property
+    def h(self):
+        return self.active.h
+
+    def freeze(self, frozen=True):
+        for inv in self.inverses.values():
+            inv.freeze(frozen)
+
+    def reset_estimate(self):
+        for inv in self.inverses.values():
+            inv.reset_estimate()
+
+    def seed_estimate(self, params):
+        self.inverses['voltage'].seed_estimate(params)
+        self.inverses['charge'].seed_estimate(charge_seed(params, self.charge_factor))
+
+    def set_settings(self, settings):
+        for inv in self.inverses.values():
+            inv.estimator.set_settings(settings)
+            inv.set_params(inv.estimator.params)
+
+    def set_limits(self, stroke_gain, v_min, v_max):
+        for inv in self.inverses.values():
+            inv.stroke_gain = stroke_gain
+            inv.v_min, inv.v_max = v_min, v_max

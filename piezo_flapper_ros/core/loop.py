@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from .adaptive import AdaptiveInverseBoucWen, AdaptiveSettings, settings_for_plant
+from .adaptive import AdaptiveSettings, DriveAdaptiveInverse, settings_for_plant
 from .compensator import InverseBoucWen, ReferencePreview
 from .pi import PIController, PIGains
 from .plant import Plant
@@ -111,7 +111,7 @@ class RunRecord:
 
 def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains=None,
              compensator_params=None, duration=None, adaptive=None, plant_changes=(),
-             lead_periods=0.0):
+             lead_periods=0.0, charge_factor=0.05):
     """Run the loop in process, with the same step order the node graph uses.
 
     Step k: the plant's sample at t_k (strain gauge) and the reference at t_k give the
@@ -124,7 +124,9 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     holds the (A, B, C) it used. ``plant_changes``: (t_s, PlantParams) pairs, each
     applied with Plant.set_params at the first step with t_k >= t_s (a live change).
     ``lead_periods``: the compensator inverts the reference this many periods ahead
-    (ReferencePreview; the compensator node's `lead_periods`).
+    (ReferencePreview; the compensator node's `lead_periods`). An adaptive compensator
+    keeps one estimate per amplifier drive (DriveAdaptiveInverse, the charge one seeded
+    with A x ``charge_factor``) and follows the drive the plant reports with each sample.
     """
     is_adaptive = adaptive is not None and adaptive is not False
     need_ff = mode in ('feedforward', 'pi_feedforward')
@@ -140,8 +142,9 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
         settings = adaptive
         if not isinstance(adaptive, AdaptiveSettings):
             settings = settings_for_plant(p, rate_hz)
-        comp = AdaptiveInverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
-                                      g.u_min, g.u_max, settings)
+        comp = DriveAdaptiveInverse(compensator_params or p.bouc_wen, p.stroke_gain,
+                                    g.u_min, g.u_max, settings, charge_factor,
+                                    plant.drive_mode)
     elif need_ff:
         comp = InverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
                               g.u_min, g.u_max)
@@ -162,6 +165,7 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
         ff = math.nan
         if need_ff:
             if is_adaptive:
+                comp.set_drive(plant.drive_mode)
                 comp.observe(out.v_piezo, out.strain_gauge, dt_ctrl)
             ff = comp.step(preview.step(r))
         if mode == 'open_loop':

@@ -14,7 +14,10 @@ for the reference stamped t_j uses exactly the measurements up to the reference
 `adaptive_delay_steps` before it, whatever order the topics arrive in, so adaptive runs
 stay bit-identical composed or as processes. The bouc_wen_* parameters are the seed:
 setting them seeds the estimate, `adaptive_frozen` holds it, a change of
-`adaptive_reset_epoch` returns it to the seed.
+`adaptive_reset_epoch` returns it to the seed. It keeps one estimate per amplifier drive
+(core/adaptive.py DriveAdaptiveInverse; the charge one seeded with A x
+`adaptive_charge_factor`) and uses the one of the drive each measurement's
+`charge_drive` entry reports, so the automatic drive's hand-over swaps them in step.
 """
 
 
@@ -29,7 +32,7 @@ from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockste
                      MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param, ParameterSet, run_node,
                      stamp_to_ns)
 from .plant_simulator import MODEL_SPECS
-from ..core.adaptive import AdaptiveInverseBoucWen, settings_for_plant
+from ..core.adaptive import DriveAdaptiveInverse, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
 from ..core.compensator import InverseBoucWen, ReferencePreview
 from ..core.plant import PlantParams
@@ -70,6 +73,11 @@ SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen
           'sampled voltage, compensated in the rows', 's',
           'mode 2 zeta/omega_n less the amplifier lead, at 10 kHz, core/adaptive.py',
           min=0.0, max=0.01),
+    Param('adaptive_charge_factor', _P.charge_hysteresis_factor, 'Seed of the charge-drive '
+          'estimate: the seed\'s A times this (charge drive narrows the loop); the estimate '
+          'in use follows the charge_drive entry of each measurement', '1',
+          'plant charge_hysteresis_factor, docs/model.md section 6, Table 17', min=1e-3,
+          max=1.0, read_only=True),
     Param('adaptive_delay_steps', 2, 'The feedforward for step j uses the measurements up to '
           'step j minus this (>= the reference lookahead keeps the pipeline full)', '',
           'reference_generator.lookahead_steps', min=0, max=100, read_only=True),
@@ -122,8 +130,9 @@ class BoucWenCompensator(Node):
 
     def _make_inverse(self, v):
         if v['adaptive']:
-            inv = AdaptiveInverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
-                                         v['v_max'], adaptive_settings(v))
+            inv = DriveAdaptiveInverse(compensator_params(v), v['stroke_gain'], v['v_min'],
+                                       v['v_max'], adaptive_settings(v),
+                                       v['adaptive_charge_factor'])
             inv.freeze(v['adaptive_frozen'])
             return inv
         return InverseBoucWen(compensator_params(v), v['stroke_gain'], v['v_min'],
@@ -142,7 +151,7 @@ class BoucWenCompensator(Node):
     def _apply(self, changed):
         v = self.params.values
         inv = self.inverse
-        adaptive = isinstance(inv, AdaptiveInverseBoucWen)
+        adaptive = isinstance(inv, DriveAdaptiveInverse)
         if v['adaptive'] != adaptive:
             # Switched live: the new compensator takes over the old one's state (v, h).
             new = self._make_inverse(v)
@@ -161,17 +170,19 @@ class BoucWenCompensator(Node):
             if 'adaptive_frozen' in changed:
                 inv.freeze(v['adaptive_frozen'])
             if any(n in changed for n in _SETTING_NAMES):
-                inv.estimator.set_settings(adaptive_settings(v))
-                inv.set_params(inv.estimator.params)
+                inv.set_settings(adaptive_settings(v))
         else:
             inv.set_params(compensator_params(v))
-        inv.stroke_gain = v['stroke_gain']
-        inv.v_min, inv.v_max = v['v_min'], v['v_max']
+        if adaptive:
+            inv.set_limits(v['stroke_gain'], v['v_min'], v['v_max'])
+        else:
+            inv.stroke_gain = v['stroke_gain']
+            inv.v_min, inv.v_max = v['v_min'], v['v_max']
         self.preview.lead = v['lead_periods']
 
     @property
     def adaptive(self):
-        return isinstance(self.inverse, AdaptiveInverseBoucWen)
+        return isinstance(self.inverse, DriveAdaptiveInverse)
 
     def _on_measurement(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
@@ -182,7 +193,9 @@ class BoucWenCompensator(Node):
         v = self.guard.value(entry(msg, name, 'effort'), MAX_VOLTAGE_V, 'measurement')
         if not (math.isfinite(y) and math.isfinite(v)):
             return
-        self.meas[t_ns] = (v, y)
+        # The amplifier drive the stack was on (plant_simulator; absent: voltage).
+        charge = entry(msg, 'charge_drive', 'position') == 1.0
+        self.meas[t_ns] = (v, y, 'charge' if charge else 'voltage')
         if len(self.meas) > 10000:      # not adaptive, or no reference: keep it bounded
             del self.meas[min(self.meas)]
         self._serve_waiting()
@@ -190,10 +203,11 @@ class BoucWenCompensator(Node):
     def _observe_until(self, t_ns):
         """Feed the estimator every held measurement stamped at or before t_ns, in order."""
         for k in sorted(m for m in self.meas if m <= t_ns):
-            v, y = self.meas.pop(k)
+            v, y, drive = self.meas.pop(k)
             if self.adaptive:
                 dt = (k - self.observed_ns) * 1e-9 if self.observed_ns is not None else None
-                if self.inverse.observe(v, y, dt):
+                switched = self.inverse.set_drive(drive)
+                if self.inverse.observe(v, y, dt) or switched:
                     self._report_estimate(k)
             self.observed_ns = k
 

@@ -255,6 +255,7 @@ def run_node(node_cls, args=None):
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
     from .params_file import Check, ParamsFileError
     from .shutdown import ShutdownSignals
@@ -272,7 +273,7 @@ def run_node(node_cls, args=None):
     except Exception as e:   # noqa: BLE001 - rcl refused the arguments: one line too
         print(f'{label}: {str(e).splitlines()[0]}', file=sys.stderr)
         sys.exit(2)
-    node = None
+    node = half = None
     try:
         with check.constructing():
             node = node_cls()
@@ -287,10 +288,14 @@ def run_node(node_cls, args=None):
         # A bad parameter file or --ros-args value: one line, no traceback.
         text = str(e) if isinstance(e, ParamsFileError) else f'{node_cls.__name__}: {e}'
         print(' '.join(text.split()), file=sys.stderr)
-        rclpy.try_shutdown()
+        if node is None:
+            half = check.node       # half built: destroyed in order below, not at exit
         sys.exit(2)
     finally:
         if node is not None:
             node.destroy_node()
+        elif half is not None:
+            # rclpy's own teardown: the subclass's may need what was never built.
+            Node.destroy_node(half)
         rclpy.try_shutdown()
         signals.close()

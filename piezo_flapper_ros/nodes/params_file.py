@@ -298,6 +298,7 @@ class Check:
     def __init__(self, argv):
         self.files = [(path, load(path)) for path in ros_args_files(argv)]
         self.specs = {}
+        self.node = None    # the node being constructed, once its parameters come
 
     def entries(self, fq_name):
         """Every Entry of every section that applies to fq_name, in file order."""
@@ -331,6 +332,10 @@ class Check:
         check = self
 
         def checked_init(pset, node, specs, *args, **kwargs):
+            # A refused file ends construction half way: run_node destroys this node
+            # before shutting rclpy down (left to the garbage collector after shutdown,
+            # a half-built node's handles crashed the process at exit, once in CI).
+            check.node = node
             check.check_specs(node.get_fully_qualified_name(), list(specs))
             original(pset, node, specs, *args, **kwargs)
 

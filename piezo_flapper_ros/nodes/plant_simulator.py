@@ -276,8 +276,12 @@ class PlantSimulator(Node):
         if not self.lockstep:
             self._pub_ns[t_ns] = time.time_ns()
             self.counts['samples'] += 1
-        self.meas_pub.publish(joint_state(t_ns, ('strain_gauge', 'laser'),
-                                          (o.strain_gauge, o.laser), (o.v_piezo, o.v_piezo)))
+        # charge_drive: 1 while the stack is on charge drive (the adaptive compensator
+        # keeps one estimate per drive and needs the drive of each sample, in step).
+        charge = 1.0 if self.plant.drive_mode == 'charge' else 0.0
+        self.meas_pub.publish(joint_state(t_ns, ('strain_gauge', 'laser', 'charge_drive'),
+                                          (o.strain_gauge, o.laser, charge),
+                                          (o.v_piezo, o.v_piezo, o.v_piezo)))
         if self._handover_pending:
             self._handover_pending = False
             self._publish_diagnostics(t_ns)
