@@ -378,7 +378,7 @@ DRIVES = ('voltage', 'charge')
 
 
 def charge_seed(params, charge_factor):
-    """The charge-drive seed: params with A scaled by charge_factor (loop width ∝ A)."""
+    """Return the charge-drive seed: params with A scaled by charge_factor (loop width ∝ A)."""
     return replace(params, A=params.A * charge_factor)
 
 
