@@ -1,7 +1,7 @@
 """SIGINT / SIGTERM end a node cleanly, every time (nodes/shutdown.py).
 
-With rclpy's own handlers a SIGTERM to an idle pi_controller was, about once in 50,
-either an RCLError traceback (exit 1) or lost with the process waiting forever. The
+With rclpy's own handlers a SIGTERM to an idle pi_controller was an RCLError traceback
+(exit 1) about once in 20 and lost, the process waiting forever, about once in 100. The
 mechanism is checked deterministically in a child interpreter (a signal while the
 executor is blocked in its wait, one before the node exists, a second one while shutting
 down); the node executables are then stopped, idle and busy, and must exit with status 0,

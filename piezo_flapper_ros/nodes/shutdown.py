@@ -1,10 +1,10 @@
 """Ctrl-C and SIGTERM end a node's spin from its own thread, race-free.
 
 rclpy's own handlers (rclpy 9.1.2) shut the context down from a signal-handling thread
-while the executor may be between two waits: measured here on `pi_controller`, 1 SIGTERM
-in ~50 then either raised RCLError ('the given context is not valid', exit status 1) as
-the executor built its next wait set, or was lost, the executor waiting forever on a
-wait set whose guard had already fired (the process had to be SIGKILLed). So nodes run
+while the executor may be between two waits: measured here on `pi_controller`, a SIGTERM
+about once in 20 raised RCLError ('the given context is not valid', exit status 1) as
+the executor built its next wait set, and about once in 100 was lost, the executor
+waiting forever on a wait set whose guard had already fired (it had to be SIGKILLed). So nodes run
 with rclpy's handlers off: Python's handlers only note the signal, a watcher thread woken
 through `signal.set_wakeup_fd` triggers a guard condition so a blocked wait returns, and
 the main thread leaves its spin loop and shuts down in order (node first, then context).
