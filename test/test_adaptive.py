@@ -230,24 +230,6 @@ def test_frozen_adaptive_compensator_is_the_fixed_one():
         model.step(v)
 
 
-def test_loop_controller_with_a_frozen_adaptive_compensator_matches_simulate_bit_for_bit():
-    ref = _sine(10.0, 2)
-    base = loop.simulate(ref, RATE, 'pi_feedforward', PLANT15, compensator_params=P12)
-    plant = Plant(PLANT15)
-    comp = AdaptiveInverseBoucWen(P12, PLANT15.stroke_gain, -20.0, 150.0)
-    comp.freeze()
-    ctrl = loop.LoopController(mode='pi_feedforward', adaptive=comp)
-    out = plant.output
-    drive = []
-    for k in range(base.t.size):
-        t = k * int(round(1e9 / RATE)) * 1e-9
-        u = ctrl.step(int(round(1e9 / RATE)) * 1e-9, ref_displacement=float(ref.value(t)),
-                      feedback=out.strain_gauge, v_piezo=out.v_piezo)
-        drive.append(u)
-        out = plant.step(u, 1 / RATE)
-    np.testing.assert_array_equal(np.array(drive), base.drive)
-
-
 def test_adaptive_needs_a_feedforward_mode():
     with pytest.raises(ValueError, match='feedforward mode'):
         loop.simulate(_sine(10.0, 1), RATE, 'pi', adaptive=True)
@@ -400,6 +382,7 @@ def test_adaptive_with_auto_drive_holds_100hz_below_1_percent_in_the_core():
     # Measured: 0.512 % (0.83, 0.84 on voltage drive, then 0.28-1.38 %); one estimator
     # across the hand-over gave 2.66 % with bursts of 12-14 % (docs/campaign.md).
     assert metrics.inner_mean(per) <= 1.0
+    # No burst: every cycle far below the single estimate's 12-14 % cycles.
     assert max(per) < 2.0
     # It ended on the charge estimate: A about the plant's 5 % of the voltage loop.
     assert rec.estimate[-1][0] < 0.2 * P12.A

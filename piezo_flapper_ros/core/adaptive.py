@@ -477,5 +477,4 @@ class DriveAdaptiveInverse:
 
     def set_limits(self, stroke_gain, v_min, v_max):
         for inv in self.inverses.values():
-            inv.stroke_gain = stroke_gain
-            inv.v_min, inv.v_max = v_min, v_max
+            inv.set_limits(stroke_gain, v_min, v_max)

@@ -42,6 +42,11 @@ class InverseBoucWen:
             raise ValueError(problem)
         self.params = params
 
+    def set_limits(self, stroke_gain, v_min, v_max):
+        """Change the stroke gain and the voltage window live (the state carries over)."""
+        self.stroke_gain = float(stroke_gain)
+        self.v_min, self.v_max = float(v_min), float(v_max)
+
     def reset(self, v0=0.0, h0=0.0):
         self.v = float(v0)
         self.h = float(h0)

@@ -19,24 +19,15 @@ MODES = ('open_loop', 'feedforward', 'pi', 'pi_feedforward')
 
 
 class LoopController:
-    """Drive voltage from reference, feedforward and feedback, for one of MODES.
+    """Drive voltage from reference, feedforward and feedback, for one of MODES."""
 
-    ``adaptive`` (optional, an AdaptiveInverseBoucWen): the controller then makes the
-    feedforward itself when none is passed. Every step with a displacement reference
-    first feeds the estimator the measured piezo voltage (``v_piezo``; the last drive
-    when not given) and the feedback, then steps the compensator, in every mode but
-    open_loop, so its state is current when a feedforward mode is switched in.
-    """
-
-    def __init__(self, gains=None, mode='pi_feedforward', adaptive=None):
+    def __init__(self, gains=None, mode='pi_feedforward'):
         if mode not in MODES:
             raise ValueError(f'mode must be one of {", ".join(MODES)}')
         self.pi = PIController(gains or PIGains())
         self.mode = mode
         self.drive = 0.0
         self._switching = False
-        self.adaptive = adaptive
-        self.feedforward = math.nan
 
     def set_mode(self, mode):
         """Switch mode bumplessly: the integral takes up the difference to the last drive."""
@@ -53,13 +44,10 @@ class LoopController:
             self._switching = True
 
     def step(self, dt, ref_displacement=math.nan, ref_voltage=math.nan, feedforward=math.nan,
-             feedback=math.nan, v_piezo=math.nan):
+             feedback=math.nan):
         """Return the drive voltage (V) for this step; the inputs a mode needs must be finite."""
         g = self.pi.gains
         mode = self.mode
-        if self.adaptive is not None and mode != 'open_loop':
-            feedforward = self._adaptive_feedforward(dt, ref_displacement, feedforward,
-                                                     feedback, v_piezo)
         if mode == 'open_loop':
             u = _need(ref_voltage, 'voltage reference')
             u = min(max(u, g.u_min), g.u_max)
@@ -76,16 +64,6 @@ class LoopController:
             u = self.pi.step(e, dt, ff)
         self.drive = u
         return u
-
-    def _adaptive_feedforward(self, dt, ref, feedforward, feedback, v_piezo):
-        comp = self.adaptive
-        v = v_piezo if math.isfinite(v_piezo) else self.drive
-        if math.isfinite(feedback):
-            comp.observe(v, feedback, dt)
-        if math.isfinite(feedforward) or not math.isfinite(ref):
-            return feedforward
-        self.feedforward = comp.step(ref)
-        return self.feedforward
 
 
 def _need(value, what):

@@ -173,11 +173,7 @@ class BoucWenCompensator(Node):
                 inv.set_settings(adaptive_settings(v))
         else:
             inv.set_params(compensator_params(v))
-        if adaptive:
-            inv.set_limits(v['stroke_gain'], v['v_min'], v['v_max'])
-        else:
-            inv.stroke_gain = v['stroke_gain']
-            inv.v_min, inv.v_max = v['v_min'], v['v_max']
+        inv.set_limits(v['stroke_gain'], v['v_min'], v['v_max'])
         self.preview.lead = v['lead_periods']
 
     @property

@@ -4,12 +4,12 @@ rclpy's own handlers (rclpy 9.1.2) shut the context down from a signal-handling 
 while the executor may be between two waits: measured here on `pi_controller`, a SIGTERM
 about once in 20 raised RCLError ('the given context is not valid', exit status 1) as
 the executor built its next wait set, and about once in 100 was lost, the executor
-waiting forever on a wait set whose guard had already fired (it had to be SIGKILLed). So nodes run
-with rclpy's handlers off: Python's handlers only note the signal, a watcher thread woken
-through `signal.set_wakeup_fd` triggers a guard condition so a blocked wait returns, and
-the main thread leaves its spin loop and shuts down in order (node first, then context).
-A second signal while the node is shutting down exits at once without cleanup, the
-escalation ros2 launch and a user at the keyboard expect.
+waiting forever on a wait set whose guard had already fired (it had to be SIGKILLed).
+So nodes run with rclpy's handlers off: Python's handlers only note the signal, a
+watcher thread woken through `signal.set_wakeup_fd` triggers a guard condition so a
+blocked wait returns, and the main thread leaves its spin loop and shuts down in order
+(node first, then context). A second signal while the node is shutting down exits at
+once without cleanup, the escalation ros2 launch and a user at the keyboard expect.
 """
 
 import os
@@ -79,11 +79,9 @@ class ShutdownSignals:
         context = executor.context
         while not self.received.is_set() and context.ok():
             executor.spin_once()
-            if self.received.is_set():
-                break
 
     def close(self):
-        """Back to the default handlers (the process is about to exit)."""
+        """Stop waking the node (it is being destroyed); a later signal still counts."""
         with self._lock:
             self._guard = None
         signal.set_wakeup_fd(-1)
