@@ -5,6 +5,8 @@
   ros__parameters:
     # Reference period: one analysis per period [s]; Table 16: 1/f; read-only
     period_s: 1.0
+    # Plant time cycle 0 starts at (the reference_generator's start_s) [s]; read-only
+    start_s: 0.0
     # Input axis of the loop; Section 4.3; read-only
     input_signal: 'reference'
     # Output axis of the loop; Section 4.3: the laser on the flapper; read-only

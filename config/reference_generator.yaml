@@ -31,6 +31,9 @@
     f1_hz: 100.0
     # Chirp frequency law
     method: 'linear'
+    # Plant time the waveform starts at; before it the reference holds the waveform's
+    # start value (a settle period: the loop's first round trips) [s]; read-only
+    start_s: 0.0
     # Step rate, the same as the plant's: sets the lookahead step [Hz]; read-only;
     # 0: the plant's default, 10 kHz in simulated time, 1 kHz in real time
     control_rate_hz: 0.0

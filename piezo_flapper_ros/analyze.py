@@ -22,7 +22,7 @@ def analyze_bag(bag_path, out_dir=None, overrides=None, plots=True):
     """Analyse the bag at ``bag_path``; write the report files into ``out_dir`` if given.
 
     ``overrides``: Settings keys (kind, period_s, input_signal, output_signal,
-    sample_rate_hz, t_step_s, namespace, close_last_cycle). Returns the report dict.
+    sample_rate_hz, t_step_s, start_s, namespace, close_last_cycle). Returns the report dict.
     Raises BagError / AnalysisError with a one-line message.
     """
     from .bag.analysis import analyze
@@ -168,6 +168,8 @@ def _parser():
     p.add_argument('--sample-rate', type=float, dest='sample_rate_hz',
                    help='analyse samples on this grid only (Hz, 0: every step)')
     p.add_argument('--t-step', type=float, dest='t_step_s', help='step time (s)')
+    p.add_argument('--start', type=float, dest='start_s',
+                   help="plant time the waveform starts at (s; the reference's start_s)")
     p.add_argument('--close-last-cycle', action='store_true', default=None,
                    help='also analyse the last cycle when no later sample closed it')
     p.add_argument('--no-plots', action='store_true', help='write no PNG files')
@@ -184,7 +186,7 @@ def main(argv=None):
     args = _parser().parse_args(argv)
     overrides = {k: getattr(args, k) for k in ('namespace', 'kind', 'period_s', 'input_signal',
                                                'output_signal', 'sample_rate_hz', 't_step_s',
-                                               'close_last_cycle')}
+                                               'start_s', 'close_last_cycle')}
     out = args.out or (str(Path(args.bag).resolve()).rstrip('/') + '_report')
     try:
         report = analyze_bag(args.bag, out, overrides, plots=not args.no_plots)

@@ -45,8 +45,10 @@ def prepare(sc):
         raise scn.ScenarioError(f'{os.path.basename(sc.path)}: nodes.reference_generator: '
                                 f'{e}') from None
     plant = nodes.setdefault('plant_simulator', {})
-    plant.setdefault('duration_s', float(ref.duration))
+    start = float(nodes.get('reference_generator', {}).get('start_s', 0.0))
+    plant.setdefault('duration_s', start + float(ref.duration))
     analyzer = nodes.setdefault('hysteresis_analyzer', {})
+    analyzer.setdefault('start_s', start)
     if ref.period is not None:
         analyzer.setdefault('period_s', float(ref.period))
     else:
@@ -60,6 +62,7 @@ def prepare(sc):
                 'output_signal': analyzer.get('output_signal', 'laser'),
                 'sample_rate_hz': analyzer.get('sample_rate_hz', 1000.0),
                 'duration_s': float(ref.duration), 'unit': ref.unit,
+                'start_s': analyzer['start_s'],
                 'sim_time': sc.time_mode == 'lockstep'}
     if ref.kind == 'step':
         analysis['t_step_s'] = float(ref.t_step)

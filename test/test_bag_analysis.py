@@ -184,6 +184,51 @@ def test_time_origin_and_input_guard_as_online(tmp_path):
     assert [c['samples'] for c in rep['cycles']] == [100, 100, 99, 100, 100]
 
 
+def _wall_clock(msgs, t0_ns, run_time=True, shift_ns=0):
+    """The run on the wall clock from t0_ns, measurements with run_time (s) or without.
+
+    shift_ns delays the samples against the waveform (a reference held that long).
+    """
+    out = []
+    for topic, log, raw in msgs:
+        t, names, pos, eff = decode_joint_state(raw)
+        if topic == '/measurement' and run_time:
+            names, pos, eff = names + ['run_time'], pos + ((t + shift_ns) * 1e-9,), eff + (1.0,)
+        out.append((topic, log, encode_joint_state(t0_ns + t + shift_ns, names, pos, eff)))
+    return out
+
+
+def test_wall_clock_origin_is_the_runs_first_sample_from_run_time(tmp_path):
+    msgs, t_ns, r, y = sine_run()
+    full = _analyze(_write(tmp_path / 'full', msgs))
+    t0 = 1_765_000_000_123_456_789      # a wall-clock stamp, not on any 1 ms grid
+    # Recorded from the run's start: the same figures as in simulated time.
+    rep = _analyze(_write(tmp_path / 'wall', _wall_clock(msgs, t0)))
+    assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle']
+    # A recording that began in cycle 1 (a late recorder): the first sample's run_time
+    # gives the run's origin, so cycles keep their index and their samples.
+    late = [m for m in _wall_clock(msgs, t0) if decode_joint_state(m[2])[0] - t0 >= 130_000_000]
+    rep = _analyze(_write(tmp_path / 'late', late))
+    assert [c['index'] for c in rep['cycles']] == [2, 3, 4]
+    assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle'][2:]
+    # Without run_time (an older bag) its first sample is the origin: the cycles are cut
+    # 0.13 s off the waveform's.
+    old = [m for m in _wall_clock(msgs, t0, run_time=False)
+           if decode_joint_state(m[2])[0] - t0 >= 130_000_000]
+    rep = _analyze(_write(tmp_path / 'old', old))
+    assert rep['hysteresis_percent']['per_cycle'] != full['hysteresis_percent']['per_cycle'][1:]
+    # A waveform that started at start_s = 0.25 s into the run: cut from there, the same
+    # cycles; cut from the run's start (start_s unknown), not.
+    held = _wall_clock(msgs, t0, shift_ns=250_000_000)
+    rep = _analyze(_write(tmp_path / 'held', held, {'analysis': dict(SINE_INFO['analysis'],
+                                                                     start_s=0.25)}))
+    assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle']
+    rep = _analyze(_write(tmp_path / 'held0', held))
+    assert rep['hysteresis_percent']['per_cycle'] != full['hysteresis_percent']['per_cycle']
+    with pytest.raises(AnalysisError, match='start_s'):
+        _analyze(tmp_path / 'held', {'start_s': -1.0})
+
+
 def _write(path, msgs, info=SINE_INFO):
     return write_bag(path, TOPICS, msgs, info)
 

@@ -13,7 +13,7 @@ from rcl_interfaces.msg import ParameterEvent
 
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
-from piezo_flapper_ros.core.metrics import inner_mean
+from piezo_flapper_ros.core.metrics import analyze_cycles, inner_mean
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
 
@@ -107,6 +107,42 @@ def test_composed_closed_loop_meets_table16_and_equals_core_run():
     laser = _laser(col)
     assert len(laser) == len(core.laser)
     assert np.array_equal(laser, core.laser)
+
+
+class _Held:
+    """A reference that starts `start` s late and holds its start value before."""
+
+    def __init__(self, ref, start):
+        self.ref, self.start = ref, start
+        self.duration = start + ref.duration
+
+    def value(self, t):
+        return self.ref.value(max(t - self.start, 0.0))
+
+
+def test_start_s_holds_the_reference_and_cycle_0_starts_with_the_waveform():
+    # A settle period before the waveform (the real-time side-by-side test's, issue 8):
+    # the reference generator holds the waveform's start value for start_s, the analyzer
+    # cuts its cycles from start_s on. Half a 10 Hz cycle: a cycle cut from 0 would mix
+    # the hold into cycle 0.
+    cycles, start = 2, 0.05
+    col = _run(_params(cycles, **{'reference_generator': {'start_s': start},
+                                  'hysteresis_analyzer': {'start_s': start},
+                                  'plant_simulator': {'duration_s': start + cycles / F}}),
+               cycles=cycles + start * F)
+    ref = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=F,
+                         cycles=cycles)
+    core = simulate(_Held(ref, start), RATE, mode='pi_feedforward')
+    assert np.array_equal(_laser(col), core.laser)
+    # Exactly the waveform's cycles, the same figures as the core run's cut from start_s.
+    t = np.arange(core.laser.size) * DT_NS * 1e-9 - start
+    grid = np.arange(core.laser.size) % int(RATE / thesis.LASER_RATE_HZ) == 0
+    expected = [c.hysteresis_percent for c in analyze_cycles(
+        t[grid], core.reference[grid], core.laser[grid], 1.0 / F, ref=core.reference[grid])]
+    got = col.messages['analysis']
+    assert [int(m.position[0]) for m in got] == list(range(cycles))
+    assert np.allclose(_hysteresis(col), expected, rtol=0.0, atol=1e-12)
+    assert inner_mean(_hysteresis(col)) <= thesis.TABLE16[10.0][1]
 
 
 def test_processes_give_bit_identical_results_to_composed():

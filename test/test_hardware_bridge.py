@@ -44,7 +44,12 @@ DT = DT_NS * 1e-9
 F = 1.0                # Hz, Table 16's middle point
 STROKE = thesis.CLOSED_LOOP_STROKE_M
 GAINS = REALTIME_GAINS[RATE]
-CYCLES = 4             # cycle 0 starts from rest: cycles 1-3 are compared
+CYCLES = 4
+# The settle period before the sine (reference_generator and analyzer start_s): the
+# graph's first round trips lag (measured here: 50-276 ms on a cold graph) while the
+# reference holds 0 m, so the PI winds up nothing and cycle 0 is a Table 16 cycle too.
+START_S = 0.5
+START_N = int(round(START_S * RATE))
 # The plant model's internal rate, plant_simulator's and the emulator's alike: its
 # integration is on the loop's critical path (test_realtime.py: the figure moves by
 # 1e-4 points from 100 kHz).
@@ -183,10 +188,12 @@ def _scenario_params():
     """The Table 16 1 Hz point, PI + Bouc-Wen feedforward, 0-15 um, in real time."""
     return graph_parameters({
         'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
-                                'frequency_hz': F, 'cycles': CYCLES + 2},
+                                'frequency_hz': F, 'cycles': CYCLES + 2, 'start_s': START_S},
         'pi_controller': {'mode': 'pi_feedforward', **GAINS},
-        'hysteresis_analyzer': {'period_s': 1.0 / F, 'sample_rate_hz': 0.0},
-        'plant_simulator': {'duration_s': CYCLES / F, 'internal_rate_hz': INTERNAL_RATE_HZ},
+        'hysteresis_analyzer': {'period_s': 1.0 / F, 'sample_rate_hz': 0.0,
+                                'start_s': START_S},
+        'plant_simulator': {'duration_s': START_S + CYCLES / F,
+                            'internal_rate_hz': INTERNAL_RATE_HZ},
     }, RATE, 'realtime', listeners=0)
 
 
@@ -206,7 +213,8 @@ def _run_scenario(tmp_path, plant):
         if plant == 'hardware_bridge':
             target = Target(tmp_path, '--seed', '0', '--record-ticks', '--rt-priority',
                             str(TARGET_PRIO))
-            bridge = Bridge(tmp_path, _bridge_params(target.port, duration_s=CYCLES / F,
+            bridge = Bridge(tmp_path, _bridge_params(target.port,
+                                                     duration_s=START_S + CYCLES / F,
                                                      min_subscribers=3,
                                                      realtime_priority=PLANT_PRIO))
         graph.start()
@@ -220,7 +228,7 @@ def _run_scenario(tmp_path, plant):
             lambda: (plant, '/') in client.node.get_node_names_and_namespaces(), 60.0)
         ok = client.set_parameters(f'/{plant}', {'running': True})
         assert ok[0][0], ok
-        steps = int(round(CYCLES / F * RATE))
+        steps = int(round((START_S + CYCLES / F) * RATE))
         done = client.spin_until(lambda: diag.count('steps') >= steps, CYCLES / F + 90.0)
         assert done, f'{plant}: run did not finish; last diagnostics {diag.last}'
         # The analyzer publishes a cycle once it is complete (not one a fault made
@@ -252,11 +260,11 @@ def _reference_samples(n):
     ref = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=F,
                          cycles=CYCLES + 2)
     t = np.arange(n) * DT
-    return t, np.array([ref.value(tk) for tk in t])
+    return t, np.array([ref.value(max(tk - START_S, 0.0)) for tk in t])
 
 
 def _figure(t, x, y):
-    return [c.hysteresis_percent for c in analyze_cycles(t, x, y, 1.0 / F, ref=x)]
+    return [c.hysteresis_percent for c in analyze_cycles(t - START_S, x, y, 1.0 / F, ref=x)]
 
 
 def _core_run(applied):
@@ -313,7 +321,7 @@ def _replay_applied(ticks, n):
 
 
 def _compared(figures, cycles):
-    """Mean of the figures of the full cycles compared (cycle 0 starts from rest)."""
+    """Mean of the figures of the full cycles compared."""
     return float(np.mean([figures[i] for i in cycles]))
 
 
@@ -355,23 +363,24 @@ def _timing(d):
     return out
 
 
-def _first_stall(ticks, length):
-    """Index of the first sample that starts `length` consecutive late ticks (or its size)."""
+def _first_stall(ticks, length, start=0):
+    """Index of the first sample from `start` on that starts `length` consecutive late ticks.
+
+    (Or the record's size when there is none.)
+    """
     late = ticks[1:, 2] == 0
     run = 0
     for i, x in enumerate(late):
+        if i < start:
+            continue
         run = run + 1 if x else 0
         if run >= length:
             return i + 1 - length
     return late.size + 1
 
 
-@pytest.mark.skipif(os.environ.get('CI') == 'true', reason=(
-    'timing-dependent on a 2-core host: in the last runs here plant_simulator read '
-    '4.7-10.7 % per cycle against the bridge 0.17-0.30 % (late commands without a fault '
-    'to mark the cycle), or no clean cycle was left; one run compared 0.2573 vs 0.2569 %'))
 def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tmp_path):
-    steps = int(round(CYCLES / F * RATE))
+    steps = int(round((START_S + CYCLES / F) * RATE))
     n = steps + 1
     period = int(round(RATE / F))
     an_br, diag_br, ticks = _run_scenario(tmp_path, 'hardware_bridge')
@@ -401,8 +410,8 @@ def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tm
     # e-stop (safe_voltage from then on). Compared: full cycles untouched in both runs,
     # nor right after a faulty one (the PI's wind-up from the stall still decays there).
     t0 = diag_sim.statuses[0]['_stamp_ns']      # the plant's first sample, stamped t0
-    faulty = {int((d['_stamp_ns'] - t0) // (period * DT_NS)) for d in diag_sim.statuses
-              if d['_message'] != 'ok'}
+    faulty = {int((d['_stamp_ns'] - t0 - START_N * DT_NS) // (period * DT_NS))
+              for d in diag_sim.statuses if d['_message'] != 'ok'}
     end_br = n - 1          # the analyzer may close the last cycle without its last sample
     if int(d_br['estops']):
         # The e-stop is the physics of what was applied: the AO the emulator applied,
@@ -414,10 +423,16 @@ def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tm
     if int(d_br['timeouts']):
         # The watchdog fired: from the first stall of command_timeout_s on (the
         # emulator's record), the bridge's safe commands were in force.
-        stall = _first_stall(ticks, int(round(0.05 / DT)))   # command_timeout_s 0.05
+        # One in the settle period that ended 0.1 s before the sine is as harmless as the
+        # simulator's there (the bridge's watchdog clears on the next fresh drive).
+        stall = _first_stall(ticks, int(round(0.05 / DT)),      # command_timeout_s 0.05
+                             START_N - int(round(0.15 / DT)))
         end_br = min(end_br, stall)
-    cycles = [i for i in range(1, min(len(h_br), len(h_sim), CYCLES))
-              if i not in faulty and i - 1 not in faulty and (i + 1) * period < end_br]
+    # A fault in the settle period (cycle -1: a cold graph's first round trips) winds
+    # nothing up: the reference holds 0 m there and the stack sits near 0 V.
+    cycles = [i for i in range(min(len(h_br), len(h_sim), CYCLES))
+              if i not in faulty and (i == 0 or i - 1 not in faulty)
+              and START_N + (i + 1) * period < end_br]
     report = (f'hysteresis % sim {h_sim} bridge {h_br} ideal {h0}; late sim '
               f'{c_sim["late_commands"]} + {c_sim["missed_ticks"]} missed, bridge '
               f'{c_br["late_commands"]} of {steps}; latency ms sim '
@@ -428,7 +443,7 @@ def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tm
               f'{os.getloadavg()}')
     print(report)
     # Exact before any fault: the analyzer's figures are the applied AO's physics.
-    good = [i for i in range(len(h_br)) if (i + 1) * period < end_br]
+    good = [i for i in range(len(h_br)) if START_N + (i + 1) * period < end_br]
     assert np.allclose([replay[i] for i in good], [h_br[i] for i in good], rtol=0.0,
                        atol=1e-6)
     # The controller answering every sample in order, its figure is the core loop's under
@@ -436,8 +451,9 @@ def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tm
     print('core loop under the bridge pattern:', [h_model[i] for i in good], 'bridge:',
           [h_br[i] for i in good])
     if not cycles:
-        # Seen here under load: a cold graph's first round trips lag 50-160 ms, the PI
-        # winds up meanwhile and the loop overshoots past the e-stop window in cycle 0.
+        # A stall past command_timeout_s in every cycle: the host did not keep the loop's
+        # deadline (before the settle period, a cold graph's first round trips of 50-276
+        # ms wound the PI up and the loop overshot past the e-stop window in cycle 0).
         pytest.skip('no full cycle without a fault in both runs (a stall; machine too '
                     'loaded): ' + report)
     # plant_simulator counts its late commands and skipped grid points but keeps no

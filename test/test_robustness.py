@@ -19,6 +19,7 @@ from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
 from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
                                             lockstep_subscription)
+from piezo_flapper_ros.nodes.plant_simulator import MEASUREMENT_NAMES
 
 RATE = 10000.0
 F = 10.0
@@ -129,8 +130,8 @@ def test_malformed_messages_mid_run_change_nothing():
     seen = {}
     for m in col.messages['measurement']:
         # Only the plant's own samples: the attacker's share the topic.
-        well_formed = (list(m.name) == ['strain_gauge', 'laser', 'charge_drive']
-                       and len(m.position) == 3 and all(map(math.isfinite, m.position)))
+        well_formed = (tuple(m.name) == MEASUREMENT_NAMES
+                       and len(m.position) == 4 and all(map(math.isfinite, m.position)))
         if well_formed and (_ns(m), tuple(m.position)) not in forged:
             seen.setdefault(_ns(m), m.position[1])
     laser = np.array([seen[k] for k in sorted(seen)])

@@ -40,6 +40,7 @@ import numpy as np
 from ..core import thesis
 from ..core.metrics import (bandwidth_3db_hz, CycleAnalyzer, frequency_response, inner_mean,
                             phase_crossing_hz, phase_deg, resonance_hz, spec_check, step_info)
+from ..run_time import run_origin_ns
 from .reader import BagError, decode_joint_state, joint_state_entry, joint_state_stamp_ns
 from .recorder import jsonable
 
@@ -87,6 +88,7 @@ class Settings:
     output_signal: str = DEFAULT_OUTPUT
     sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ
     t_step_s: float = 0.0
+    start_s: float = 0.0
     unit: str = 'm'
     namespace: str = ''
     sim_time: bool = False
@@ -163,6 +165,7 @@ def resolve_settings(run_info, events=None, overrides=None, namespace=''):
         sample_rate_hz=float(pick('sample_rate_hz', 'sample_rate_hz',
                                   default=DEFAULT_SAMPLE_RATE_HZ)),
         t_step_s=float(pick('t_step_s', reference_key='t_step', default=0.0)),
+        start_s=float(pick('start_s', 'start_s', 'start_s', default=0.0)),
         unit=pick('unit', reference_key='unit', default='m'),
         sim_time=bool(pick('sim_time', 'use_sim_time', default=False)),
         namespace=ns, close_last_cycle=bool(overrides.get('close_last_cycle', False)),
@@ -177,6 +180,8 @@ def resolve_settings(run_info, events=None, overrides=None, namespace=''):
                             'analyzer or reference parameters (give --period)')
     if not s.sample_rate_hz >= 0.0:
         raise AnalysisError(f'sample_rate_hz must be >= 0, got {s.sample_rate_hz!r}')
+    if not (math.isfinite(s.start_s) and s.start_s >= 0.0):
+        raise AnalysisError(f'start_s must be finite and >= 0, got {s.start_s!r}')
     return s
 
 
@@ -395,7 +400,8 @@ class _Run:
                 self.loop_stride = max(1, int(math.ceil(per_cycle / LOOP_POINTS)))
 
     def sample(self, t_ns, x, y, r):
-        t = (t_ns - self.t0_ns) * 1e-9
+        # Waveform time: the reference generator's start_s after the run's first sample.
+        t = (t_ns - self.t0_ns) * 1e-9 - self.s.start_s
         self.n_samples += 1
         self.times.add((t, x, y, r))
         if self.cycles is not None:
@@ -491,8 +497,9 @@ def _stream(bag, roles, settings, run, online, pairer, status=None):
                 if role != 'measurement':
                     early.append((role, t_ns, msgtype, raw))
                     continue
-                # As online: simulated time counts from 0, wall time from the first sample.
-                run.t0_ns = 0 if settings.sim_time else t_ns
+                # As online: simulated time counts from 0, wall time from the run's first
+                # sample (its run_time entry; else this sample).
+                run.t0_ns = _run_origin_ns(bag, msgtype, raw, t_ns, settings.sim_time)
                 for item in early:
                     if not (grid and (item[1] - run.t0_ns) % grid):
                         _feed(bag, settings, run, pairer, *item)
@@ -503,6 +510,13 @@ def _stream(bag, roles, settings, run, online, pairer, status=None):
         except (IndexError, ValueError, UnicodeDecodeError) as e:   # struct.error: ValueError
             raise BagError(f'{bag.path}: malformed {msgtype} message on {topic}: {e}') from None
     pairer.finish()
+
+
+def _run_origin_ns(bag, msgtype, raw, t_ns, sim_time):
+    if sim_time:
+        return 0
+    _, names, position, _ = _decode(bag, msgtype, raw)
+    return run_origin_ns(names, position, t_ns)
 
 
 def _decode(bag, msgtype, raw):

@@ -17,6 +17,8 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
+from ..run_time import RUN_TIME, run_origin_ns as _run_origin_ns  # noqa: F401
+
 # Lockstep topics: reliable (a drop would stall the loop), keep-last deep enough (1 s at
 # 10 kHz) that a recorder or analyzer running behind the loop loses nothing.
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
@@ -219,6 +221,15 @@ def entry(msg, name, field):
         return float(values[i])
     except (ValueError, IndexError):
         return math.nan
+
+
+def run_origin_ns(msg, t_ns, sim_time):
+    """Return the stamp (ns) of the run's first sample, as the measurement msg tells it.
+
+    Simulated time counts from 0 with the run; on the wall clock the sample's `run_time`
+    entry gives it (bag.reader.run_origin_ns), else t_ns itself is the origin.
+    """
+    return 0 if sim_time else _run_origin_ns(msg.name, msg.position, t_ns)
 
 
 def make_executor(context=None):

@@ -31,7 +31,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
 from .common import (LOCKSTEP_QOS, lockstep_publisher, ns_to_stamp, Param, ParameterSet,
-                     run_node)
+                     run_node, RUN_TIME)
 from ..bag.reader import decode_joint_state, encode_joint_state, joint_state_entry
 from ..bridge import protocol as P
 from ..bridge.target import set_realtime_priority
@@ -44,7 +44,7 @@ BACKENDS = ('udp', 'nidaqmx')
 # ~15.1 um (core loop at 500 Hz): inside, with 1.4 um to spare; a loop that overshoots
 # the full stroke by more than Table 7 allows is stopped.
 ESTOP_WINDOW_M = thesis.SPEC_STROKE_M * (1.0 + thesis.SPEC_OVERSHOOT_PERCENT / 100.0)
-_MEAS_NAMES = ('strain_gauge', 'laser')
+_MEAS_NAMES = ('strain_gauge', 'laser', RUN_TIME)
 _S = P.Scaling()
 
 SPECS = [
@@ -712,8 +712,9 @@ class HardwareBridge(Node):
                 self.finished = True
         if to_send is not None:
             self.link.send_command(*to_send)    # the time-critical part first
-        self.meas_pub.publish(encode_joint_state(stamp, _MEAS_NAMES, (sg, laser),
-                                                 (v_piezo, v_piezo)))
+        self.meas_pub.publish(encode_joint_state(
+            stamp, _MEAS_NAMES, (sg, laser, (stamp - self.first_stamp_ns) * 1e-9),
+            (v_piezo,) * 3))
         if fault != self._fault_shown:
             self._fault_shown = fault
             if fault:

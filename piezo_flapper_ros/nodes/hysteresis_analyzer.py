@@ -14,7 +14,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, lockstep_subscription, MAX_DISPLACEMENT_M,
-                     MAX_VOLTAGE_V, ns_to_stamp, Param, ParameterSet, run_node, stamp_to_ns)
+                     MAX_VOLTAGE_V, ns_to_stamp, Param, ParameterSet, run_node, run_origin_ns,
+                     stamp_to_ns)
 from ..core import thesis
 from ..core.metrics import CycleAnalyzer
 
@@ -24,6 +25,8 @@ FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
 SPECS = [
     Param('period_s', 1.0, 'Reference period: one analysis per period', 's',
           'Table 16: 1/f', min=1e-5, max=1e6, read_only=True),
+    Param('start_s', 0.0, "Plant time cycle 0 starts at (the reference_generator's start_s)",
+          's', '', min=0.0, max=1e5, read_only=True),
     Param('input_signal', 'reference', 'Input axis of the loop', '', 'Section 4.3',
           choices=('reference', 'drive', 'piezo_voltage'), read_only=True),
     Param('output_signal', 'laser', 'Output axis of the loop', '',
@@ -67,9 +70,9 @@ class HysteresisAnalyzer(Node):
     def _on_measurement(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
         if self.t0_ns is None:
-            # Simulated time starts at 0 with the run; on the wall clock the first sample
-            # is the origin (the reference generator counts from it too).
-            self.t0_ns = 0 if self.get_parameter('use_sim_time').value else t_ns
+            # The run's first sample is the origin, as for the reference generator: a
+            # restarted analyzer cuts the cycles where the first one did.
+            self.t0_ns = run_origin_ns(msg, t_ns, self.get_parameter('use_sim_time').value)
         if t_ns <= self.last_ns:
             return      # a re-sent step: already analysed
         y = self.guard.value(entry(msg, self.params['output_signal'], 'position'),
@@ -112,7 +115,8 @@ class HysteresisAnalyzer(Node):
                 del self.refs[k]
             on_grid = self.grid_ns == 0 or (t_ns - self.t0_ns) % self.grid_ns == 0
             if on_grid and math.isfinite(x):
-                t = (t_ns - self.t0_ns) * 1e-9
+                # Waveform time, as the offline analysis counts it.
+                t = (t_ns - self.t0_ns) * 1e-9 - self.params['start_s']
                 for res in self.cycles.add(t, x, y, r if math.isfinite(r) else None):
                     self._report(res, t_ns)
         for k in [k for k in self.inputs if self.meas and k < min(self.meas)]:

@@ -26,7 +26,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .common import (entry, joint_state, lockstep_publisher, lockstep_subscription,
-                     ns_to_stamp, Param, ParameterSet, run_node, stamp_to_ns)
+                     ns_to_stamp, Param, ParameterSet, run_node, RUN_TIME, stamp_to_ns)
 from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
@@ -153,6 +153,9 @@ RUN_SPECS = [
 # control_rate_hz = 0 resolves to these (docs/performance.md, real-time section).
 LOCKSTEP_RATE_HZ = 10000.0
 REALTIME_RATE_HZ = 1000.0
+# `measurement` entries (position: m, m, 1 on charge drive, s since the run's first sample;
+# effort: the stack voltage in every entry).
+MEASUREMENT_NAMES = ('strain_gauge', 'laser', 'charge_drive', RUN_TIME)
 # Real-time figures (latency, tick lag) are percentiles over this many recent samples.
 _WINDOW = 5000
 
@@ -279,9 +282,10 @@ class PlantSimulator(Node):
         # charge_drive: 1 while the stack is on charge drive (the adaptive compensator
         # keeps one estimate per drive and needs the drive of each sample, in step).
         charge = 1.0 if self.plant.drive_mode == 'charge' else 0.0
-        self.meas_pub.publish(joint_state(t_ns, ('strain_gauge', 'laser', 'charge_drive'),
-                                          (o.strain_gauge, o.laser, charge),
-                                          (o.v_piezo, o.v_piezo, o.v_piezo)))
+        self.meas_pub.publish(joint_state(t_ns, MEASUREMENT_NAMES,
+                                          (o.strain_gauge, o.laser, charge,
+                                           (t_ns - self._t0_ns) * 1e-9),
+                                          (o.v_piezo,) * 4))
         if self._handover_pending:
             self._handover_pending = False
             self._publish_diagnostics(t_ns)

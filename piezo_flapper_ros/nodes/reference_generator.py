@@ -4,7 +4,9 @@ Driven by the plant's `measurement`: for the sample stamped t_k it publishes the
 for t_k (if not sent yet) and for the next `lookahead_steps` steps, so the reference and
 the compensator's feedforward are already at the controller when the next measurement
 arrives (a step then needs only the two hops plant → controller → plant). Time counts
-from 0 in simulated time, from the first measurement on the wall clock.
+from 0 in simulated time, from the run's first sample on the wall clock (the measurement's
+`run_time` tells it, so a restarted generator goes on with the same waveform). With
+`start_s` the waveform starts that late and the reference holds its start value before.
 """
 
 
@@ -14,7 +16,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
-                     MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, stamp_to_ns)
+                     MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, run_origin_ns,
+                     stamp_to_ns)
 from .plant_simulator import LOCKSTEP_RATE_HZ, REALTIME_RATE_HZ
 from ..core import thesis
 from ..core.signals import make_reference
@@ -46,6 +49,9 @@ SPECS = [
     Param('f1_hz', thesis.CHIRP_F1_HZ, 'Chirp end frequency', 'Hz',
           'Section 4.4: 100 Hz; Appendix D: 2000 Hz', min=1e-4, max=1e5),
     Param('method', 'linear', 'Chirp frequency law', '', '', choices=('linear', 'logarithmic')),
+    Param('start_s', 0.0, 'Plant time the waveform starts at; before it the reference holds '
+          "the waveform's start value (a settle period: the loop's first round trips, the "
+          "hysteresis_analyzer's start_s)", 's', '', min=0.0, max=1e5, read_only=True),
     Param('control_rate_hz', 0.0, "Step rate, the same as the plant's: sets the lookahead "
           "step (0: the plant's default, 10 kHz in simulated time, 1 kHz in real time)", 'Hz',
           'plant_simulator.control_rate', min=0.0, max=1e5, read_only=True),
@@ -108,8 +114,8 @@ class ReferenceGenerator(Node):
         self.reference = reference_from(self.params.values)
 
     def _publish(self, t_ns):
-        t = (t_ns - self.t0_ns) * 1e-9
-        value = float(self.reference.value(t))
+        t = (t_ns - self.t0_ns) * 1e-9 - self.params['start_s']
+        value = float(self.reference.value(max(t, 0.0)))
         if self.reference.unit == 'm':
             msg = joint_state(t_ns, ('reference',), position=(value,))
         else:
@@ -130,7 +136,7 @@ class ReferenceGenerator(Node):
         if not self.guard.stamp(t_ns, None):
             return
         if self.t0_ns is None:
-            self.t0_ns = 0 if self.get_parameter('use_sim_time').value else t_ns
+            self.t0_ns = run_origin_ns(msg, t_ns, self.get_parameter('use_sim_time').value)
         if t_ns < self.t0_ns:
             self.guard.reject('stamp_before_start')
             return
