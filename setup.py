@@ -58,7 +58,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', sorted(glob.glob('config/*.yaml'))),
+        ('share/' + package_name + '/config',
+         sorted(glob.glob('config/*.yaml') + glob.glob('config/*.xml'))),
         ('share/' + package_name + '/config/scenarios',
          sorted(glob.glob('config/scenarios/*.yaml'))),
     ] + lib_wrappers(),

@@ -18,17 +18,12 @@ import os
 import sys
 import time
 
-from . import experiment, scenario as scn
+from . import config_path, experiment, scenario as scn
 
 
 def scenario_dir():
     """config/scenarios in the source tree, else the installed share/ copy."""
-    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    src = os.path.join(here, 'config', 'scenarios')
-    if os.path.isdir(src):
-        return src
-    from ament_index_python.packages import get_package_share_directory
-    return os.path.join(get_package_share_directory('piezo_flapper_ros'), 'config', 'scenarios')
+    return config_path('scenarios')
 
 
 def select(paths, full):

@@ -22,6 +22,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 import yaml
 
+from . import config_path
 from .nodes.common import make_executor
 
 # A service request unanswered this long is sent again on a new client entity (Client._call).
@@ -73,6 +74,18 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1):
     adaptive = bool(out['bouc_wen_compensator'].get('adaptive', False))
     out['plant_simulator'].setdefault('min_subscribers', 3 + adaptive + listeners)
     return out
+
+
+def fastdds_profile():
+    """Path of config/fastdds_profile.xml (0.1 s writer heartbeats: why in the file), or None.
+
+    The node processes a Graph starts use it unless FASTDDS_DEFAULT_PROFILES_FILE is set.
+    """
+    try:
+        path = config_path('fastdds_profile.xml')
+    except Exception:   # noqa: BLE001 - not installed where ament_index can find it
+        return None
+    return path if os.path.isfile(path) else None
 
 
 class Graph:
@@ -135,6 +148,9 @@ class Graph:
         env = dict(os.environ)
         root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env['PYTHONPATH'] = root + os.pathsep + env.get('PYTHONPATH', '')
+        profile = fastdds_profile()
+        if profile:
+            env.setdefault('FASTDDS_DEFAULT_PROFILES_FILE', profile)
         pfile = os.path.join(self._tmp.name, f'{name}.yaml')
         cmd = [sys.executable, '-m', f'piezo_flapper_ros.nodes.{name}', '--ros-args',
                '--params-file', pfile]

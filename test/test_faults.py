@@ -160,6 +160,10 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
             assert stamps[-1] * 1e-9 > died.t_sim_s
 
 
+def _ns(m):
+    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
+
+
 def _collector_drives(collector):
     drives = {}
     for m in collector.messages['drive']:
@@ -199,16 +203,22 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
         reach(2 * KILL_AT_S)
         # Controller: killed, the plant holds, then steps at safe_voltage after the
         # watchdog; restarted, it answers the next sample and lockstep resumes.
-        k_kill = col.last_stamp_ns
         os.kill(graph.procs['pi_controller'].pid, signal.SIGKILL)
         assert client.spin_until(lambda: 'pi_controller' in graph.dead(), 10.0)
-        # What came in before the new process exists came from the old controller (the
-        # collector lags the plant: the old one may have answered steps after k_kill).
+        # What comes in before the new process exists came from the old controller (the
+        # collector lags the plant: the old one may have answered steps after the kill
+        # was seen here); its last drives in flight are in within 0.5 s.
+        client.spin_until(lambda: False, 0.5)
         n_old = len(col.messages['drive'])
         graph.restart('pi_controller')
-        # The plant steps at safe_voltage until the new controller answers a sample.
-        assert client.spin_until(lambda: max(_collector_drives(col), default=0) > k_kill
-                                 + 2 * DT_NS, 30.0)
+
+        # The plant steps at safe_voltage until the new controller answers a sample:
+        # wait for one of its drives here (this runner may match its publisher a moment
+        # after the plant did).
+        def new_drive():
+            old = {_ns(m) for m in col.messages['drive'][:n_old]}
+            return any(_ns(m) not in old for m in col.messages['drive'][n_old:])
+        assert client.spin_until(new_drive, 30.0)
         reach(col.last_stamp_ns * 1e-9 + 0.002)
     finally:
         graph.stop()

@@ -48,7 +48,8 @@ CYCLES = 4
 # The settle period before the sine (reference_generator and analyzer start_s): the
 # graph's first round trips lag (measured here: 50-276 ms on a cold graph) while the
 # reference holds 0 m, so the PI winds up nothing and cycle 0 is a Table 16 cycle too.
-START_S = 0.5
+# As long as the bridge's start grace, so that the watchdog guards the whole sine.
+START_S = START_GRACE_S
 START_N = int(round(START_S * RATE))
 # The plant model's internal rate, plant_simulator's and the emulator's alike: its
 # integration is on the loop's critical path (test_realtime.py: the figure moves by
@@ -259,7 +260,9 @@ def _plant():
 def _reference_samples(n):
     ref = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=F,
                          cycles=CYCLES + 2)
-    t = np.arange(n) * DT
+    # Times as the nodes compute them, integer ns * 1e-9 (the cycle boundaries then cut
+    # the same samples: k * DT put one boundary sample in the other cycle once).
+    t = (np.arange(n) * DT_NS) * 1e-9
     return t, np.array([ref.value(max(tk - START_S, 0.0)) for tk in t])
 
 
@@ -420,14 +423,14 @@ def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tm
         first = np.flatnonzero(out[:-2] & out[1:-1] & out[2:])
         assert first.size, 'an e-stop the applied drive does not explain'
         end_br = int(first[0]) + 2
-    if int(d_br['timeouts']):
-        # The watchdog fired: from the first stall of command_timeout_s on (the
-        # emulator's record), the bridge's safe commands were in force.
-        # One in the settle period that ended 0.1 s before the sine is as harmless as the
-        # simulator's there (the bridge's watchdog clears on the next fresh drive).
-        stall = _first_stall(ticks, int(round(0.05 / DT)),      # command_timeout_s 0.05
-                             START_N - int(round(0.15 / DT)))
-        end_br = min(end_br, stall)
+    # From the first stall of command_timeout_s on (the emulator's record) the bridge's
+    # safe commands were in force, or, within the stream's first START_GRACE_S (its
+    # watchdog's start grace), no fault marks the stall (seen once: 340 ms in cycle 0,
+    # the cycle at 31.7 %). One in the settle period that ended 0.1 s before the sine is
+    # as harmless as the simulator's there (the watchdog clears on the next fresh drive).
+    stall = _first_stall(ticks, int(round(0.05 / DT)),      # command_timeout_s 0.05
+                         START_N - int(round(0.15 / DT)))
+    end_br = min(end_br, stall)
     # A fault in the settle period (cycle -1: a cold graph's first round trips) winds
     # nothing up: the reference holds 0 m there and the stack sits near 0 V.
     cycles = [i for i in range(min(len(h_br), len(h_sim), CYCLES))
@@ -617,8 +620,13 @@ def test_injected_loss_duplication_and_reordering_are_counted_exactly(tmp_path):
         first = loop.collector.messages['measurement'][0]
         end = stamp_to_ns(first.header.stamp) + 2 * 10**9
         loop.wait(lambda: loop.collector.last_stamp_ns >= end, 30.0, 'run not finished')
-        loop.client.spin_until(lambda: False, 0.3)
         assert loop.bridge.proc.poll() is None, 'the bridge died'
+        # The emulator first, so that nothing is injected after the bridge's last
+        # diagnostics (it streams until stopped; stopping the bridge first lost the race
+        # by one reordered sample once); then the bridge's next diagnostics hold it all.
+        loop.target.stop()
+        n = len(loop.diag.statuses)
+        loop.client.spin_until(lambda: len(loop.diag.statuses) >= n + 3, 5.0)
     finally:
         loop.close()
     d = loop.diag.last

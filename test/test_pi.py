@@ -211,6 +211,42 @@ def test_open_loop_to_pi_switch_is_bumpless(target):
     assert max(steps) <= g.kp * 1e-6 + DT * g.ki * 1e-6 + 1e-9
 
 
+@pytest.mark.parametrize('ramp_s', [0.0, 0.2])
+def test_join_far_from_the_reference_ramps_back_without_a_step(ramp_s):
+    # A controller restarted after the real-time watchdog drove the stack to 0 V, with
+    # the sine's reference at 10 um (test_realtime.py's restart), at the 500 Hz gains.
+    from piezo_flapper_ros.core.compensator import InverseBoucWen
+    from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+    dt = 1.0 / 500.0
+    g = REALTIME_GAINS[500.0]
+    plant = Plant(PlantParams(strain_gauge_noise_m=0.0, laser_noise_m=0.0))
+    ctrl = LoopController(PIGains(kp=g['kp'], ki=g['ki']), 'pi_feedforward')
+    p = plant.params
+    comp = InverseBoucWen(p.bouc_wen, p.stroke_gain, ctrl.pi.gains.u_min, ctrl.pi.gains.u_max)
+    ref = 10e-6
+    out = plant.output
+    ctrl.start_from(out.v_piezo, out.strain_gauge, ramp_s)
+    drives, err = [out.v_piezo], []
+    for _ in range(250):
+        u = ctrl.step(dt, ref_displacement=ref, feedforward=comp.step(ref),
+                      feedback=out.strain_gauge)
+        drives.append(u)
+        out = plant.step(u, dt)
+        err.append(abs(ref - out.strain_gauge))
+    steps = [abs(b - a) for a, b in zip(drives, drives[1:])]
+    assert steps[0] == pytest.approx(0.0, abs=1e-12)    # the join itself: no bump
+    if ramp_s == 0.0:
+        # The PI's full step response: the integral takes ki*e*dt = 10 V in one step.
+        assert max(steps) > 5.0
+    else:
+        # Along the ramp the reference moves 10 um / 100 steps: kp*0.1 um + ki*e*dt per
+        # step, e at most a few tenths of a um. Below the loop's own largest step while
+        # it tracked the 1 Hz sine in the real-time test (2.6 V measured).
+        assert max(steps) < 1.0
+    # Back on the reference within the ramp + 0.1 s, either way.
+    assert max(err[int((ramp_s + 0.1) / dt):]) < 0.05e-6
+
+
 def test_mode_switch_refuses_unknown_modes_and_missing_inputs():
     ctrl = LoopController(mode='pi')
     with pytest.raises(ValueError, match='mode must be one of'):

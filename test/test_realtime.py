@@ -16,16 +16,20 @@ import os
 import statistics
 import subprocess
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
 
 from piezo_flapper_ros.core import thesis
+from piezo_flapper_ros.core.metrics import analyze_cycles
+from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
-from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
-                                            lockstep_subscription, stamp_to_ns)
-from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+from piezo_flapper_ros.nodes.common import (entry, joint_state, lockstep_publisher,
+                                            lockstep_subscription, RUN_TIME, stamp_to_ns)
+from piezo_flapper_ros.nodes.pi_controller import JOIN_FOLLOW_V, REALTIME_GAINS
 
 RATE = 500.0                 # Hz, module docstring
 F = 1.0                      # Hz, Table 16's middle point
@@ -264,3 +268,205 @@ def test_lockstep_watchdog_steps_to_safe_voltage_and_resumes():
     finally:
         graph.stop()
         client.close()
+
+
+# ---------------------------------------------------- restarts in a real-time run (issue 9)
+
+START_S = 0.5               # settle period (reference_generator / analyzer start_s)
+TIMEOUT_S = 0.05            # plant_simulator command_timeout_s (its default)
+
+
+def _ns(m):
+    return stamp_to_ns(m.header.stamp)
+
+
+def _outage(stamps, after_ns):
+    """Index of the last drive before the first gap of more than 0.5 s after after_ns."""
+    for i in range(len(stamps) - 1):
+        if stamps[i] >= after_ns and stamps[i + 1] - stamps[i] > 500_000_000:
+            return i
+    return None
+
+
+def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_voltage_step():
+    # The Table 16 1 Hz point in real time as processes under SCHED_FIFO, after a 0.5 s
+    # settle. In cycle 1 the analyzer is SIGKILLed and started again; in cycle 3 the
+    # controller. The plant's command watchdog drives the stack to safe_voltage, the
+    # restarted controller joins from the voltage the stack holds, and the loop goes on.
+    cycles = 9
+    seconds = START_S + cycles / F
+    period_ns = int(round(1e9 / F))
+    dt_ns = int(round(1e9 / RATE))
+    kill_at = {'hysteresis_analyzer': START_S + 1.3, 'pi_controller': START_S + 3.3}
+    params = graph_parameters({
+        'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
+                                'frequency_hz': F, 'cycles': cycles + 2, 'start_s': START_S},
+        'pi_controller': {'mode': 'pi_feedforward', **REALTIME_GAINS[RATE]},
+        'hysteresis_analyzer': {'period_s': 1.0 / F, 'sample_rate_hz': 0.0,
+                                'start_s': START_S},
+        'plant_simulator': {'duration_s': seconds, 'internal_rate_hz': INTERNAL_RATE_HZ},
+    }, RATE, 'realtime', listeners=1)
+    client = Client()
+    graph = Graph(params, processes=True)
+    try:
+        graph.start()
+        for p in graph.procs.values():
+            _fifo(p.pid)
+        col = Collector(client, '', ('measurement', 'drive', 'analysis'))
+        diag = PlantDiagnostics(client)
+        client.wait_for_graph(graph, 60.0)
+        assert client.spin_until(col.matched, 30.0)
+        assert client.set_parameters('/plant_simulator', {'running': True})[0][0]
+        assert client.spin_until(lambda: col.messages['measurement'], 30.0)
+        first = col.messages['measurement'][0]
+        # The run's origin, as every node takes it (the first sample may not be ours).
+        origin = _ns(first) - int(round(entry(first, RUN_TIME, 'position') * 1e9))
+
+        def reach(run_s):
+            # By the wall clock the plant stamps with, not by what this runner has seen
+            # (it may lag the loop by seconds: it runs under time sharing).
+            client.spin_until(lambda: time.time_ns() - origin >= run_s * 1e9, 60.0)
+            assert not graph.dead(), graph.dead()
+
+        for name, at in kill_at.items():
+            reach(at)
+            os.kill(graph.procs[name].pid, 9)
+            assert client.spin_until(lambda: name in graph.dead(), 10.0)
+            pid = graph.restart(name)
+            # The controller is in the loop: at the loop's priority from the start (under
+            # time sharing beside real-time processes it was measured to never catch up).
+            # The analyzer is not, and stays under time sharing: its ~2 s of imports and
+            # discovery at a real-time priority would starve this runner meanwhile.
+            if name == 'pi_controller':
+                _fifo(pid)
+        steps = int(round(seconds * RATE))
+        assert client.spin_until(lambda: int(diag.last.get('steps', -1)) >= steps, 90.0), \
+            diag.last
+        client.spin_until(lambda: len(col.messages['analysis']) >= cycles - 2, 10.0)
+        client.spin_until(lambda: False, 0.5)
+    finally:
+        graph.stop()
+        client.close()
+    d = diag.last
+    c = {k: int(d[k]) for k in ('steps', 'samples', 'missed_ticks', 'in_time_commands',
+                                'late_commands', 'safe_steps', 'timeouts')}
+    # The plant's accounting holds through both restarts.
+    assert c['steps'] == steps and c['samples'] + c['missed_ticks'] == steps + 1
+    assert c['in_time_commands'] + c['late_commands'] == c['samples'] - 1
+    # Judged between diagnostics that both reported no fault (every sample of an outage
+    # is late by definition).
+    late = judged = 0
+    for a, b in zip(diag.statuses, diag.statuses[1:]):
+        if a['_message'] == b['_message'] == 'ok':
+            dl = int(b['late_commands']) - int(a['late_commands'])
+            late += dl
+            judged += dl + int(b['in_time_commands']) - int(a['in_time_commands'])
+    late_share = late / max(1, judged)
+    meas = {}
+    for m in col.messages['measurement']:
+        meas.setdefault(_ns(m), m.effort[0])
+    drives = sorted({_ns(m): m.effort[0] for m in col.messages['drive']}.items())
+    stamps = [t for t, _ in drives]
+    kill_ns = origin + int(round((kill_at['pi_controller'] - 0.5) * 1e9))
+    i = _outage(stamps, kill_ns)
+    assert i is not None, 'no outage in the drives after the controller was killed'
+    last_old, t_new = stamps[i], stamps[i + 1]
+    old, new = drives[:i + 1], drives[i + 1:]
+    # The loop's own steps while it tracked the sine, before the kill.
+    steady = [v for t, v in old if t - origin >= (START_S + 0.1) * 1e9]
+    normal = max(abs(b - a) for a, b in zip(steady, steady[1:]))
+    v_held = meas.get(t_new, math.nan)
+    bump = new[0][1] - v_held
+    # What the stack itself saw (each sample's voltage): its largest change between two
+    # samples while the loop tracked the sine, and in the second after the restart.
+    stack = sorted(meas.items())
+    applied = [(t, abs(b - a)) for (_, a), (t, b) in zip(stack, stack[1:])]
+    applied_before = max(dv for t, dv in applied
+                         if origin + (START_S + 0.1) * 1e9 <= t <= last_old)
+    applied_after = max(dv for t, dv in applied if t_new <= t <= t_new + 1_000_000_000)
+    # The loop's own figures, from the laser samples this runner received and the
+    # waveform the reference generator (never killed) sent: the analyzer's check.
+    laser = {}
+    for m in col.messages['measurement']:
+        laser.setdefault(_ns(m), m.position[1])
+    t_run = (np.array(sorted(laser)) - origin) * 1e-9 - START_S
+    wave = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=F,
+                          cycles=cycles + 2)
+    x = np.array([wave.value(max(t, 0.0)) for t in t_run])
+    y = np.array([laser[k] for k in sorted(laser)])
+    loop_figures = {c.index: c.hysteresis_percent
+                    for c in analyze_cycles(t_run, x, y, 1.0 / F, ref=x)}
+    # The fault: the first raised after the last drive of the old controller.
+    faults = [x['_stamp_ns'] for x in diag.statuses
+              if x['_message'] == 'command timeout' and x['_stamp_ns'] > last_old]
+    assert faults, 'no command timeout after the controller was killed'
+    t_fault = faults[0]
+    t_safe = next((t for t, v in sorted(meas.items()) if t >= t_fault and abs(v) < 0.1),
+                  None)
+    ana = col.messages['analysis']
+    figures = {int(m.position[0]): (m.position[1], _ns(m)) for m in ana}
+    # The restarted analyzer's: stamped after the kill (the old one was dead by then;
+    # counting arrivals here instead mistook an old one arriving late for a new one).
+    t_kill_ana = origin + int(round(kill_at['hysteresis_analyzer'] * 1e9))
+    restarted = [int(m.position[0]) for m in ana if _ns(m) > t_kill_ana]
+    print(f'\nreal-time restarts at {RATE:g} Hz: {c}; late outside the outage '
+          f'{100 * late_share:.1f} %; the old controller\'s last drive at '
+          f'{(last_old - origin) * 1e-9:.3f} s, fault at +{(t_fault - last_old) * 1e-6:.1f} '
+          f'ms, stack below 0.1 V at '
+          f'{"never" if t_safe is None else f"+{(t_safe - t_fault) * 1e-6:.1f} ms"}; new '
+          f'controller\'s first drive at {(t_new - origin) * 1e-9:.3f} s: {new[0][1]:.4f} V '
+          f'against the held {v_held:.4f} V (bump {bump:+.4f} V; largest step of the loop '
+          f'before {normal:.4f} V); the stack\'s largest change between samples '
+          f'{applied_before:.3f} V before, {applied_after:.3f} V in the second after; analyzer '
+          f'cycles {sorted(figures)}, restarted one published {restarted}; hysteresis % '
+          f'{ {k: round(v[0], 3) for k, v in sorted(figures.items())} }, the loop\'s from the '
+          f'samples received { {k: round(v, 3) for k, v in loop_figures.items()} }; '
+          f'load {os.getloadavg()}')
+    # Exact, timing or not: every analysis message closes its cycle with the run's first
+    # sample of the next (or one a few missed ticks later), numbered as the run numbers
+    # it: the restarted analyzer cut the run's cycles, not cycles from its first sample.
+    for m in ana:
+        k = int(m.position[0])
+        close = _ns(m) - origin - int(round(START_S * 1e9))
+        assert (k + 1) * period_ns <= close < (k + 1) * period_ns + 20 * dt_ns, (k, close)
+    assert restarted and min(restarted) >= 2, restarted
+    # The drive stayed inside the amplifier's range, old and new controller alike.
+    assert all(thesis.AMP_OUTPUT_MIN_V <= v <= thesis.AMP_OUTPUT_MAX_V for _, v in drives)
+    assert thesis.AMP_OUTPUT_MIN_V <= float(d['drive_min_v']) <= float(d['drive_max_v']) \
+        <= thesis.AMP_OUTPUT_MAX_V
+    # The watchdog acted within its time: the fault is stamped at the first grid point
+    # past command_timeout_s after the last drive the plant received (its sample + its
+    # latency), and the stack went to safe_voltage (0 V) while no controller was there.
+    # The last drive this runner saw may not have reached the plant (the kill can fall
+    # between a write's deliveries: seen once here, the fault 44 ms after it).
+    assert TIMEOUT_S * 1e9 - 5 * dt_ns <= t_fault - last_old <= TIMEOUT_S * 1e9 + 10 * dt_ns
+    assert t_safe is not None and t_safe < t_new
+    if late_share >= 0.1:
+        pytest.skip(f'{100 * late_share:.0f} % of the commands late outside the outage: '
+                    'the host does not keep its deadlines now (restart bump '
+                    f'{bump:+.4f} V, largest step before {normal:.4f} V)')
+    # Bumpless: the new controller starts from the voltage the stack held at the sample
+    # it answers, no further from it than the loop's own steps before the kill.
+    assert math.isfinite(bump) and abs(bump) <= normal
+    # And back along the join's ramp: the stack moves no more between two samples than
+    # the loop's own largest step plus the join's follow tolerance (a drive sent while
+    # the plant still refused ours may be applied, at most JOIN_FOLLOW_V off).
+    assert applied_after <= applied_before + JOIN_FOLLOW_V
+    # The analyzer's figures are the loop's (both analysers, before and after its restart).
+    for k, (h, _) in figures.items():
+        assert h == pytest.approx(loop_figures[k], abs=1e-6), (k, h, loop_figures[k])
+    # The run resumed: the cycles after the outage (and after the one it touched) are
+    # closed loop again, Table 5's < 3 %; not those a later stall of this shared host
+    # touched (a command timeout: safe_voltage; seen once, cycles 7-8 at 1.8 / 3.3 %).
+    spans = [(a, b) for a, b in diag.fault_spans() if a > t_new]
+
+    def start_ns(k):
+        return origin + int(round((START_S + k / F) * 1e9))
+    resumed = [k for k in loop_figures if start_ns(k) > t_new + period_ns]
+    assert resumed, loop_figures
+    # (nor the cycle after one: the PI's wind-up from the stall still decays there)
+    clean = [k for k in resumed if not any(a <= start_ns(k + 1) and b >= start_ns(k - 1)
+                                           for a, b in spans)]
+    if not clean:
+        pytest.skip(f'a command timeout after the restart in every cycle left: {spans}')
+    assert max(loop_figures[k] for k in clean) < thesis.SPEC_HYSTERESIS_PERCENT

@@ -38,7 +38,6 @@ import math
 import time
 
 import numpy as np
-from scipy import optimize, signal
 
 from .bouc_wen import BoucWenParams, h_step
 
@@ -365,6 +364,7 @@ def fit_bouc_wen(runs, stroke_gain, fit_n=False, fit_offset=True, fit_delay=True
     ``d_bounds`` (m/V): search range of the 1-D stage (default from the data).
     Returns a BoucWenFit with SI parameters.
     """
+    from scipy import optimize   # here: the nodes import this module and never fit
     runs = list(runs)
     if not runs:
         raise ValueError('no runs to fit')
@@ -564,6 +564,7 @@ class DynamicsFit:
 
 def mode_response(u, dt, mode_hz, damping_ratio):
     """Response of ω²/(s² + 2ζωs + ω²) to samples u (first-order hold between samples)."""
+    from scipy import signal
     w = 2.0 * math.pi * mode_hz
     num, den = [w * w], [1.0, 2.0 * damping_ratio * w, w * w]
     bd, ad, _ = signal.cont2discrete((num, den), dt, method='foh')
@@ -582,6 +583,7 @@ def fit_dynamics(run, bouc_wen=None, stroke_gain=1.0, mode_hz_range=None):
     first-order hold only approximates (the amplifier's exponential approach to each new
     command). Samples must be uniform and fast enough to see the mode (below Nyquist).
     """
+    from scipy import optimize
     t, v, y = run.t, run.v, run.y
     dt = float(np.median(np.diff(t)))
     if not dt > 0.0:

@@ -12,7 +12,6 @@ import numpy as np
 from .adaptive import AdaptiveSettings, DriveAdaptiveInverse, settings_for_plant
 from .compensator import InverseBoucWen, ReferencePreview
 from .pi import PIController, PIGains
-from .plant import Plant
 
 # Section 4.3 / Fig. 41: open loop, feedforward compensator only, PI only, PI + compensator.
 MODES = ('open_loop', 'feedforward', 'pi', 'pi_feedforward')
@@ -28,6 +27,7 @@ class LoopController:
         self.mode = mode
         self.drive = 0.0
         self._switching = False
+        self._ramp = None       # [displacement at the join (m), ramp length (s), elapsed (s)]
 
     def set_mode(self, mode):
         """Switch mode bumplessly: the integral takes up the difference to the last drive."""
@@ -37,11 +37,26 @@ class LoopController:
             self._switching = True
         self.mode = mode
 
-    def start_from(self, drive):
-        """Join a running actuator: the next PI step outputs `drive` (V), not a step to it."""
+    @property
+    def ramping(self):
+        """True while the reference ramp of a join (start_from with ramp_s) is under way."""
+        return self._ramp is not None
+
+    def start_from(self, drive, feedback=None, ramp_s=0.0):
+        """Join a running actuator: the next PI step outputs `drive` (V), not a step to it.
+
+        With ``ramp_s`` > 0 and the ``feedback`` (m) at the join, the PI's reference moves
+        from that displacement to the true one over ramp_s (s) of steps: a controller
+        joining a stack that its watchdog drove to the safe voltage, far from the
+        reference, brings it back along a ramp instead of with its full step response
+        (at the 500 Hz real-time gains, ~10 V per step for a 10 um error).
+        """
         self.drive = float(drive)
         if self.mode in ('pi', 'pi_feedforward'):
             self._switching = True
+        self._ramp = None
+        if ramp_s > 0.0 and feedback is not None and math.isfinite(feedback):
+            self._ramp = [float(feedback), float(ramp_s), 0.0]
 
     def step(self, dt, ref_displacement=math.nan, ref_voltage=math.nan, feedforward=math.nan,
              feedback=math.nan):
@@ -55,7 +70,16 @@ class LoopController:
             u = _need(feedforward, 'feedforward')
             u = min(max(u, g.u_min), g.u_max)
         else:
-            e = _need(ref_displacement, 'displacement reference') - _need(feedback, 'feedback')
+            r = _need(ref_displacement, 'displacement reference')
+            y = _need(feedback, 'feedback')
+            if self._ramp is not None:
+                y0, length, elapsed = self._ramp
+                if not self._switching:
+                    elapsed += dt
+                w = min(1.0, elapsed / length)
+                r = y0 + (r - y0) * w
+                self._ramp = None if w >= 1.0 else [y0, length, elapsed]
+            e = r - y
             ff = _need(feedforward, 'feedforward') if mode == 'pi_feedforward' else 0.0
             if self._switching:
                 # Bumpless entry: this step's output equals the last drive.
@@ -110,6 +134,7 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     need_ff = mode in ('feedforward', 'pi_feedforward')
     if is_adaptive and not need_ff:
         raise ValueError('adaptive needs a feedforward mode (feedforward or pi_feedforward)')
+    from .plant import Plant     # here: pi_controller imports this module for LoopController
     plant = Plant(plant_params)
     p = plant.params
     changes = sorted(plant_changes, key=lambda c: c[0])

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
-from scipy import signal
 from scipy.interpolate import Akima1DInterpolator
 
 DB_3 = 10.0 ** (-3.0 / 20.0)  # magnitude ratio of -3 dB
@@ -661,6 +660,7 @@ def frequency_response(u, y, fs, nperseg=None, window='hann', noverlap=None):
     if nperseg is None:
         nperseg = max(min(u.size, 256), u.size // 8)
     kw = dict(fs=fs, window=window, nperseg=int(nperseg), noverlap=noverlap)
+    from scipy import signal     # here: 0.4-0.8 s of import the online analyzer never needs
     f, puu = signal.welch(u, **kw)
     _, puy = signal.csd(u, y, **kw)
     _, coh = signal.coherence(u, y, **kw)
@@ -752,6 +752,7 @@ def resonance_hz(f, H, coherence=None, min_coherence=0.9, min_prominence_db=1.0)
     if fv.size < 3:
         return math.nan, math.nan
     db = 20.0 * np.log10(np.abs(hv))
+    from scipy import signal
     peaks, _ = signal.find_peaks(db, prominence=min_prominence_db)
     if peaks.size == 0:
         return math.nan, math.nan

@@ -19,6 +19,12 @@ from sensor_msgs.msg import JointState
 
 from ..run_time import RUN_TIME, run_origin_ns as _run_origin_ns  # noqa: F401
 
+# control_rate_hz = 0 resolves to these, in every node alike (docs/performance.md, real
+# time). Here, not in plant_simulator: the other nodes need them without the plant model's
+# imports (a restarted controller is back in the loop that much sooner).
+LOCKSTEP_RATE_HZ = 10000.0
+REALTIME_RATE_HZ = 1000.0
+
 # Lockstep topics: reliable (a drop would stall the loop), keep-last deep enough (1 s at
 # 10 kHz) that a recorder or analyzer running behind the loop loses nothing.
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,

@@ -22,6 +22,9 @@ from ..core.metrics import CycleAnalyzer
 FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
            'max_tracking_error', 'rms_tracking_error', 'peak_to_peak')
 
+# A measurement waits this long (in stamps: a second of samples) for its input.
+UNPAIRED_WAIT_NS = 1_000_000_000
+
 SPECS = [
     Param('period_s', 1.0, 'Reference period: one analysis per period', 's',
           'Table 16: 1/f', min=1e-5, max=1e6, read_only=True),
@@ -104,8 +107,18 @@ class HysteresisAnalyzer(Node):
         self._drain()
 
     def _drain(self):
+        newest_input = max(self.inputs, default=-1)
+        newest_meas = max(self.meas, default=-1)
         for t_ns in sorted(self.meas):
             if t_ns not in self.inputs:
+                if newest_input > t_ns or newest_meas - t_ns > UNPAIRED_WAIT_NS:
+                    # Its input can no longer come (one publisher, in stamp order), or
+                    # has not for a second of samples: sent before this analyzer's
+                    # subscription matched, e.g. after a restart. Waiting would stall
+                    # the analysis for good, the queue growing meanwhile.
+                    del self.meas[t_ns]
+                    self.guard.reject('sample_without_input')
+                    continue
                 break
             x = self.inputs.pop(t_ns)
             y = self.meas.pop(t_ns)

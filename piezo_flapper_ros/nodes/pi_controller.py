@@ -12,10 +12,9 @@ import math
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
-                     MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param, ParameterSet, run_node,
-                     stamp_to_ns)
-from .plant_simulator import LOCKSTEP_RATE_HZ, REALTIME_RATE_HZ
+from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
+                     lockstep_subscription, MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param,
+                     ParameterSet, REALTIME_RATE_HZ, run_node, stamp_to_ns)
 from ..core import thesis
 from ..core.loop import LoopController, MODES
 from ..core.pi import ANTIWINDUP, PIGains
@@ -43,6 +42,16 @@ SPECS = [
     Param('control_rate_hz', 0.0, 'Nominal step rate, sets the first step dt (0: the '
           "plant's default, 10 kHz in simulated time, 1 kHz in real time)", 'Hz',
           'plant_simulator.control_rate', min=0.0, max=1e5, read_only=True),
+    Param('max_sample_age_s', 0.05, 'Real time: a measurement older than this on arrival '
+          '(node clock minus its stamp) is skipped unanswered: the plant refuses a drive that '
+          "late as stale (plant_simulator's and hardware_bridge's command_timeout_s), and a "
+          'controller answering a backlog in order never catches up (0: answer every '
+          'sample; simulated time: never skipped)', 's', 'plant_simulator.command_timeout_s',
+          min=0.0, max=10.0),
+    Param('join_ramp_s', 0.2, 'A joining controller (join_held_voltage) takes its reference from '
+          'the displacement measured at the join to the true one over this time, so a '
+          'restart after a watchdog fault comes back along a ramp, not with a step '
+          'response (0: at once)', 's', 'docs/faults.md', min=0.0, max=10.0),
     Param('join_held_voltage', 'auto', 'Start from the voltage the stack holds (the first '
           'drive equals it, the integral takes up the difference): auto = in real time, '
           'and in simulated time when the stack holds more than 1 mV (a fresh simulated '
@@ -64,6 +73,10 @@ REALTIME_GAINS = {1000.0: {'kp': 1.0e6, 'ki': 1.5e9}, 500.0: {'kp': 5.0e5, 'ki':
 # core.loop.simulate; a stack holding more than this is a running plant the controller
 # joins, and its first drive then equals the held voltage (bumpless restart).
 JOIN_THRESHOLD_V = 1e-3
+# While a join's ramp is under way, a stack voltage further than this from the last drive
+# means the plant is not applying our drives (yet): each applied drive shows in the next
+# sample within the amplifier's lag, and the ramp's drive steps stay well below 1 V.
+JOIN_FOLLOW_V = 1.0
 # Longest step (in nominal periods) the integral advances by in one go: a real-time tick
 # that ran late integrates a few periods; a restart or a cut may leave seconds.
 MAX_DT_STEPS = 10
@@ -81,9 +94,9 @@ class PIControllerNode(Node):
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
         self.loop = LoopController(gains_from(self.params.values), self.params['mode'])
         rate = self.params['control_rate_hz']
+        self.sim_time = self.get_parameter('use_sim_time').value
         if rate <= 0.0:
-            sim = self.get_parameter('use_sim_time').value
-            rate = LOCKSTEP_RATE_HZ if sim else REALTIME_RATE_HZ
+            rate = LOCKSTEP_RATE_HZ if self.sim_time else REALTIME_RATE_HZ
         self.nominal_dt = 1.0 / rate
         self.meas = {}      # stamp ns -> feedback (m)
         self.refs = {}      # stamp ns -> (displacement m, voltage V)
@@ -91,7 +104,8 @@ class PIControllerNode(Node):
         self.last_ns = None
         self.last_drive = None
         self.v_joined = 0.0
-        self.v_held = {}    # stamp ns -> piezo V, until the first step
+        self.v_meas = {}    # stamp ns -> the stack's voltage at that sample (V)
+        self.rejoins = 0    # joins repeated while the stack did not follow our drives
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'drive')
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
@@ -117,15 +131,23 @@ class PIControllerNode(Node):
             # subscription matched us late). Answer it again; the state is not touched.
             self.pub.publish(self.last_drive)
             return
+        max_age = self.params['max_sample_age_s']
+        if max_age > 0.0 and not self.sim_time:
+            # Measured (docs/faults.md): a controller restarted into a running real-time
+            # graph was handed samples up to 1.9 s old, queued while it started; answered
+            # in order, every drive is stale at the plant and it falls further behind.
+            age = self.get_clock().now().nanoseconds - t_ns
+            if age > max_age * 1e9:
+                self.guard.reject('stale_sample_skipped', f'{age * 1e-6:.1f} ms old')
+                return
         fb = self.guard.value(entry(msg, self.params['feedback'], 'position'),
                               MAX_DISPLACEMENT_M, 'feedback')
         if math.isfinite(fb) and self.guard.stamp(t_ns, self.last_ns):
             self.meas[t_ns] = fb
-            if self.last_ns is None:
-                # The voltage the stack holds at each sample: a controller joining a
-                # running plant (restarted after a crash) starts from it, not with a step.
-                v = entry(msg, self.params['feedback'], 'effort')
-                self.v_held[t_ns] = v if math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V else 0.0
+            # The voltage the stack holds at each sample: a controller joining a running
+            # plant (restarted after a crash) starts from it, not with a step.
+            v = entry(msg, self.params['feedback'], 'effort')
+            self.v_meas[t_ns] = v if math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V else math.nan
             self._try_step()
 
     def _on_reference(self, msg):
@@ -171,12 +193,31 @@ class PIControllerNode(Node):
             # integrate the error over its whole length in one step: at most MAX_DT_STEPS
             # periods (lockstep steps are exactly one period, so this never acts there).
             dt = min(dt, MAX_DT_STEPS * self.nominal_dt)
+            if self.loop.ramping:
+                # A joining controller's first samples come irregularly (its start-up
+                # backlog, stale ones skipped): a gap integrated in one go would step the
+                # drive (measured: 6.3 V after a real-time restart). One period per step.
+                dt = min(dt, self.nominal_dt)
             disp, volt = self.refs[t_ns]
+            v_now = self.v_meas.get(t_ns, math.nan)
             if self.last_ns is None:
-                self.v_joined = self.v_held.get(t_ns, 0.0)
-                self.v_held = {}
+                self.v_joined = v_now if math.isfinite(v_now) else 0.0
                 if self._joins():
-                    self.loop.start_from(self.v_joined)
+                    self.loop.start_from(self.v_joined, self.meas[t_ns],
+                                         self.params['join_ramp_s'])
+            elif (self.loop.ramping and math.isfinite(v_now)
+                    and abs(v_now - self.loop.drive) > JOIN_FOLLOW_V):
+                # The stack does not follow our drives yet: the plant still steps at its
+                # safe voltage, or refuses our first drives as stale. Join again from what
+                # it holds, or the integral winds up on an error no drive of ours acted on
+                # (measured: 43 V after 27 such samples, then a 19 V jump when the plant
+                # took the drives).
+                if self.rejoins == 0:
+                    self.get_logger().info(
+                        f'the stack holds {v_now:.3f} V, not our last drive '
+                        f'{self.loop.drive:.3f} V: joining again until it follows')
+                self.rejoins += 1
+                self.loop.start_from(v_now, self.meas[t_ns], self.params['join_ramp_s'])
             try:
                 u = self.loop.step(dt, ref_displacement=disp, ref_voltage=volt,
                                    feedforward=self.ffs.get(t_ns, math.nan),
@@ -189,7 +230,7 @@ class PIControllerNode(Node):
             skipped = sum(1 for k in self.meas if k < t_ns)
             if skipped:
                 self.guard.reject('incomplete_step_skipped', f'{skipped} before t = {t_ns}')
-            for d in (self.meas, self.refs, self.ffs):
+            for d in (self.meas, self.refs, self.ffs, self.v_meas):
                 for k in [k for k in d if k <= t_ns]:
                     del d[k]
             self.last_drive = joint_state(t_ns, ('drive',), effort=(u,))

@@ -25,8 +25,9 @@ from rclpy.timer import TimerInfo
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from .common import (entry, joint_state, lockstep_publisher, lockstep_subscription,
-                     ns_to_stamp, Param, ParameterSet, run_node, RUN_TIME, stamp_to_ns)
+from .common import (entry, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
+                     lockstep_subscription, ns_to_stamp, Param, ParameterSet,
+                     REALTIME_RATE_HZ, run_node, RUN_TIME, stamp_to_ns)
 from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
@@ -150,9 +151,6 @@ RUN_SPECS = [
           '', min=1e-3, max=100.0),
 ]
 
-# control_rate_hz = 0 resolves to these (docs/performance.md, real-time section).
-LOCKSTEP_RATE_HZ = 10000.0
-REALTIME_RATE_HZ = 1000.0
 # `measurement` entries (position: m, m, 1 on charge drive, s since the run's first sample;
 # effort: the stack voltage in every entry).
 MEASUREMENT_NAMES = ('strain_gauge', 'laser', 'charge_drive', RUN_TIME)

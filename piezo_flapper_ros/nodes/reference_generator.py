@@ -15,10 +15,9 @@ import math
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
-                     MAX_DISPLACEMENT_M, Param, ParameterSet, run_node, run_origin_ns,
-                     stamp_to_ns)
-from .plant_simulator import LOCKSTEP_RATE_HZ, REALTIME_RATE_HZ
+from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
+                     lockstep_subscription, MAX_DISPLACEMENT_M, Param, ParameterSet,
+                     REALTIME_RATE_HZ, run_node, run_origin_ns, stamp_to_ns)
 from ..core import thesis
 from ..core.signals import make_reference
 
