@@ -16,6 +16,7 @@ import time
 
 import rclpy
 from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import JointState
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -42,8 +43,8 @@ def echo_main():
     ex.add_node(node)
     try:
         ex.spin()
-    except KeyboardInterrupt:
-        pass
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass        # proc.terminate(): rclpy's SIGTERM handler shuts the context down
     finally:
         rclpy.try_shutdown()
 
