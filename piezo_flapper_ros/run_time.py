@@ -12,13 +12,8 @@ import math
 RUN_TIME = 'run_time'
 
 
-def run_origin_ns(names, position, t_ns):
-    """Return the stamp (ns) of the run's first sample: t_ns minus the run_time given."""
-    try:
-        i = list(names).index(RUN_TIME)
-        rt = float(position[i]) if len(position) == len(names) else math.nan
-    except ValueError:
-        rt = math.nan
-    if math.isfinite(rt) and 0.0 <= rt <= t_ns * 1e-9:
-        return t_ns - int(round(rt * 1e9))
+def run_origin_ns(t_ns, run_time_s):
+    """Return the stamp (ns) of the run's first sample: t_ns less its run_time, else t_ns."""
+    if math.isfinite(run_time_s) and 0.0 <= run_time_s <= t_ns * 1e-9:
+        return t_ns - int(round(run_time_s * 1e9))
     return t_ns

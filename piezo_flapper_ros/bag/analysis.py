@@ -40,7 +40,7 @@ import numpy as np
 from ..core import thesis
 from ..core.metrics import (bandwidth_3db_hz, CycleAnalyzer, frequency_response, inner_mean,
                             phase_crossing_hz, phase_deg, resonance_hz, spec_check, step_info)
-from ..run_time import run_origin_ns
+from ..run_time import RUN_TIME, run_origin_ns
 from .reader import BagError, decode_joint_state, joint_state_entry, joint_state_stamp_ns
 from .recorder import jsonable
 
@@ -516,7 +516,7 @@ def _run_origin_ns(bag, msgtype, raw, t_ns, sim_time):
     if sim_time:
         return 0
     _, names, position, _ = _decode(bag, msgtype, raw)
-    return run_origin_ns(names, position, t_ns)
+    return run_origin_ns(t_ns, joint_state_entry(names, position, RUN_TIME))
 
 
 def _decode(bag, msgtype, raw):

@@ -17,7 +17,7 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
-from ..run_time import RUN_TIME, run_origin_ns as _run_origin_ns  # noqa: F401
+from ..run_time import RUN_TIME, run_origin_ns as _run_origin_ns
 
 # control_rate_hz = 0 resolves to these, in every node alike (docs/performance.md, real
 # time). Here, not in plant_simulator: the other nodes need them without the plant model's
@@ -235,7 +235,7 @@ def run_origin_ns(msg, t_ns, sim_time):
     Simulated time counts from 0 with the run; on the wall clock the sample's `run_time`
     entry gives it (bag.reader.run_origin_ns), else t_ns itself is the origin.
     """
-    return 0 if sim_time else _run_origin_ns(msg.name, msg.position, t_ns)
+    return 0 if sim_time else _run_origin_ns(t_ns, entry(msg, RUN_TIME, 'position'))
 
 
 def make_executor(context=None):

@@ -107,11 +107,10 @@ class HysteresisAnalyzer(Node):
         self._drain()
 
     def _drain(self):
-        newest_input = max(self.inputs, default=-1)
-        newest_meas = max(self.meas, default=-1)
         for t_ns in sorted(self.meas):
             if t_ns not in self.inputs:
-                if newest_input > t_ns or newest_meas - t_ns > UNPAIRED_WAIT_NS:
+                if (max(self.inputs, default=-1) > t_ns
+                        or max(self.meas) - t_ns > UNPAIRED_WAIT_NS):
                     # Its input can no longer come (one publisher, in stamp order), or
                     # has not for a second of samples: sent before this analyzer's
                     # subscription matched, e.g. after a restart. Waiting would stall

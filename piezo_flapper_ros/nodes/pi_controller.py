@@ -104,7 +104,7 @@ class PIControllerNode(Node):
         self.last_ns = None
         self.last_drive = None
         self.v_joined = 0.0
-        self.v_meas = {}    # stamp ns -> the stack's voltage at that sample (V)
+        self.v_meas = {}    # stamp ns -> the stack's voltage (V), while joining
         self.rejoins = 0    # joins repeated while the stack did not follow our drives
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'drive')
@@ -144,10 +144,12 @@ class PIControllerNode(Node):
                               MAX_DISPLACEMENT_M, 'feedback')
         if math.isfinite(fb) and self.guard.stamp(t_ns, self.last_ns):
             self.meas[t_ns] = fb
-            # The voltage the stack holds at each sample: a controller joining a running
-            # plant (restarted after a crash) starts from it, not with a step.
-            v = entry(msg, self.params['feedback'], 'effort')
-            self.v_meas[t_ns] = v if math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V else math.nan
+            if self.last_ns is None or self.loop.ramping:
+                # The voltage the stack holds: a controller joining a running plant
+                # (restarted after a crash) starts from it, and follows it while it ramps.
+                v = entry(msg, self.params['feedback'], 'effort')
+                self.v_meas[t_ns] = (v if math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V
+                                     else math.nan)
             self._try_step()
 
     def _on_reference(self, msg):
