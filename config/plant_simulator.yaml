@@ -86,5 +86,7 @@
     safe_voltage: 0.0
     # Lockstep: publish /clock every this much plant time (the other nodes pair by stamp, so their clocks only need to follow, not lead) [s]; docs/performance.md; read-only
     clock_period_s: 0.001
+    # Publish `applied_drive`: for every control interval, the voltage in force over it and the age of the sample it answered (the run's real-time timing, interval by interval, for the bag); docs/performance.md; read-only
+    publish_applied: false
     # Period of the diagnostics message (plant time) [s]
     diagnostics_period_s: 0.1

@@ -10,7 +10,8 @@ import math
 from hypothesis import given, settings, strategies as st
 import pytest
 
-from piezo_flapper_ros.core.loop import LoopController
+from piezo_flapper_ros.core.loop import (JOIN_FOLLOW_V, LoopController, MAX_DT_STEPS,
+                                         StampedLoop)
 from piezo_flapper_ros.core.pi import ANTIWINDUP, PIController, PIGains
 from piezo_flapper_ros.core.plant import Plant, PlantParams
 
@@ -245,6 +246,71 @@ def test_join_far_from_the_reference_ramps_back_without_a_step(ramp_s):
         assert max(steps) < 1.0
     # Back on the reference within the ramp + 0.1 s, either way.
     assert max(err[int((ramp_s + 0.1) / dt):]) < 0.05e-6
+
+
+# --- StampedLoop: the controller node's per-sample rules ----------------------------------
+
+PERIOD_NS = 2_000_000      # 500 Hz
+
+
+def _stamped(join='never', ramp_s=0.0, kp=0.0, ki=1e9):
+    gains = PIGains(kp=kp, ki=ki, antiwindup='conditional_integration')
+    return StampedLoop(LoopController(gains, 'pi'), PERIOD_NS * 1e-9, join,
+                       ramp_s)
+
+
+def test_stamped_loop_takes_dt_from_the_stamps_at_most_max_dt_steps_periods():
+    s = _stamped()
+    e = 1e-7            # ki*e*period = 0.2 V per period of constant error
+    per_period = 1e9 * e * PERIOD_NS * 1e-9
+    u = [s.step(k * PERIOD_NS, 0.0, ref_displacement=e) for k in range(3)]
+    # Output before the integral's update: 0, one period, two periods.
+    assert u == pytest.approx([0.0, per_period, 2 * per_period], abs=1e-12)
+    # Samples 3 and 4 skipped: the step at 5 integrates the three periods since 2 (the
+    # next output shows it).
+    u.append(s.step(5 * PERIOD_NS, 0.0, ref_displacement=e))
+    u.append(s.step(6 * PERIOD_NS, 0.0, ref_displacement=e))
+    assert u[-1] - u[-2] == pytest.approx(3 * per_period, abs=1e-12)
+    # A gap of 50 periods (a stall): at most MAX_DT_STEPS of them integrated.
+    u.append(s.step(56 * PERIOD_NS, 0.0, ref_displacement=e))
+    u.append(s.step(57 * PERIOD_NS, 0.0, ref_displacement=e))
+    assert u[-1] - u[-2] == pytest.approx(MAX_DT_STEPS * per_period, abs=1e-12)
+
+
+@pytest.mark.parametrize('join,held,first', [('never', 5.0, 0.5), ('always', 0.0, 0.0),
+                                             ('always', 5.0, 5.0), ('held', 5.0, 5.0),
+                                             ('held', 1e-4, 0.5)])
+def test_stamped_loop_joins_the_held_voltage_by_its_rule(join, held, first):
+    # kp*e = 0.5 V: a fresh start outputs that; a join outputs what the stack holds.
+    s = _stamped(join, kp=5e5)
+    assert s.step(0, 0.0, held, ref_displacement=1e-6) == pytest.approx(first, abs=1e-12)
+    assert s.v_joined == held
+    assert not s.needs_stack_voltage
+
+
+def test_stamped_loop_joins_again_while_the_stack_does_not_follow():
+    s = _stamped('always', ramp_s=0.2, kp=5e5, ki=5e8)
+    assert s.step(0, 0.0, 0.0, ref_displacement=10e-6) == 0.0
+    assert s.needs_stack_voltage       # along the ramp
+    # The plant holds its safe 0 V for 20 samples: each time it is 1 V or more off the
+    # last drive the controller joins it again, so the drive never runs away.
+    drives = [s.step(k * PERIOD_NS, 0.0, 0.0, ref_displacement=10e-6) for k in range(1, 21)]
+    assert s.rejoins > 0 and max(drives) < 2 * JOIN_FOLLOW_V
+    # Once the stack follows its drives there is no further re-join.
+    n = s.rejoins
+    v = drives[-1]
+    for k in range(21, 60):
+        v = s.step(k * PERIOD_NS, 0.0, v, ref_displacement=10e-6)
+    assert s.rejoins == n
+
+
+def test_stamped_loop_counts_a_refused_step_as_taken():
+    s = _stamped()
+    with pytest.raises(ValueError, match='feedback missing'):
+        s.step(0, math.nan, ref_displacement=1e-6)
+    assert s.last_ns == 0
+    with pytest.raises(ValueError, match='join must be one of'):
+        _stamped('sometimes')
 
 
 def test_mode_switch_refuses_unknown_modes_and_missing_inputs():

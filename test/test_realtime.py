@@ -223,10 +223,12 @@ def test_lockstep_watchdog_steps_to_safe_voltage_and_resumes():
     watchdog_s = 0.3
     graph = Graph({'plant_simulator': {'running': False, 'min_subscribers': 1,
                                        'lockstep_watchdog_s': watchdog_s,
-                                       'safe_voltage': 0.0}}, nodes=('plant_simulator',))
+                                       'safe_voltage': 0.0, 'publish_applied': True}},
+                  nodes=('plant_simulator',))
     client = Client()
     answer = [True]
     meas = []
+    applied = {}
     try:
         graph.start()
         pub = lockstep_publisher(client.node, JointState, 'drive')
@@ -238,6 +240,10 @@ def test_lockstep_watchdog_steps_to_safe_voltage_and_resumes():
                 pub.publish(joint_state(t, ('drive',), effort=(100.0,)))
 
         lockstep_subscription(client.node, JointState, 'measurement', on_measurement)
+        lockstep_subscription(client.node, JointState, 'applied_drive', lambda m: applied.update(
+            {stamp_to_ns(m.header.stamp): (entry(m, 'drive', 'effort'),
+                                           entry(m, 'drive', 'position'),
+                                           entry(m, 'sample', 'position'))}))
         diag = []
         client.node.create_subscription(
             DiagnosticArray, '/diagnostics',
@@ -265,6 +271,16 @@ def test_lockstep_watchdog_steps_to_safe_voltage_and_resumes():
         assert plant.fault == '' and plant.counts['timeouts'] == 1
         safe = plant.counts['safe_steps']
         assert 30 <= safe <= len(meas)
+        # The per-interval record: every step's, the answered ones at 100 V with age 0, the
+        # safe ones at safe_voltage answering nothing (age nan); every sample published.
+        client.spin_until(lambda: False, 0.2)
+        keys = sorted(applied)
+        assert keys == list(range(0, len(keys) * 100_000, 100_000))
+        assert set(keys) <= {t for t, _ in meas}
+        rec = [applied[t] for t in keys]
+        assert sum(1 for v, age, _ in rec if math.isnan(age) and v == 0.0) == safe
+        assert sum(1 for v, age, _ in rec if age == 0.0 and v == 100.0) == len(rec) - safe
+        assert all(pub == 1.0 for _, _, pub in rec)
     finally:
         graph.stop()
         client.close()

@@ -90,6 +90,83 @@ class LoopController:
         return u
 
 
+# A stack holding more than this is a running plant a controller joins ('held' rule of
+# StampedLoop): its first drive then equals the held voltage (bumpless restart); below it a
+# fresh run starts as simulate() does, with kp*e + ff.
+JOIN_THRESHOLD_V = 1e-3
+# While a join's ramp is under way, a stack voltage further than this from the last drive
+# means the plant is not applying our drives (yet): each applied drive shows in the next
+# sample within the amplifier's lag, and the ramp's drive steps stay well below 1 V.
+JOIN_FOLLOW_V = 1.0
+# Longest step (in nominal periods) the integral advances by in one go: a real-time tick
+# that ran late integrates a few periods; a restart or a cut may leave seconds.
+MAX_DT_STEPS = 10
+JOIN_RULES = ('always', 'never', 'held')
+
+
+class StampedLoop:
+    """A LoopController stepped on stamped samples, as the PI controller node steps it.
+
+    dt is the stamps' difference, at most MAX_DT_STEPS nominal periods (one while a join's
+    ramp runs: a joining controller's first samples come irregularly, and a gap integrated
+    in one go would step the drive, 6.3 V measured after a real-time restart). At the
+    first sample the controller joins the stack's voltage (``join``: 'always', 'never', or
+    'held' when the stack holds more than JOIN_THRESHOLD_V) along a ``ramp_s`` reference
+    ramp, and joins again from the stack's voltage while the ramp runs and the stack does
+    not follow its drives. The real-time test replays a run through this class to show
+    that the graph's figures are the core's under the run's recorded timing.
+    """
+
+    def __init__(self, loop, nominal_dt, join='never', ramp_s=0.0):
+        if join not in JOIN_RULES:
+            raise ValueError(f'join must be one of {", ".join(JOIN_RULES)}')
+        self.loop = loop
+        self.nominal_dt = float(nominal_dt)
+        self.join = join
+        self.ramp_s = float(ramp_s)
+        self.last_ns = None
+        self.v_joined = 0.0     # the stack's voltage at the first sample (V)
+        self.rejoins = 0        # joins repeated while the stack did not follow the drives
+        self.rejoined_from = None   # (stack V, last drive V) of the latest re-join
+
+    @property
+    def needs_stack_voltage(self):
+        """True while step() uses the stack voltage: the first sample and a join's ramp."""
+        return self.last_ns is None or self.loop.ramping
+
+    def step(self, t_ns, feedback, stack_voltage=math.nan, ref_displacement=math.nan,
+             ref_voltage=math.nan, feedforward=math.nan):
+        """Return the drive (V) for the sample stamped t_ns (int ns).
+
+        Raises ValueError as LoopController.step does; a step that raises still counts as
+        taken (the next dt runs from t_ns).
+        """
+        loop = self.loop
+        if self.last_ns is None:
+            dt = self.nominal_dt
+            self.v_joined = stack_voltage if math.isfinite(stack_voltage) else 0.0
+            if self.join == 'always' or (self.join == 'held'
+                                         and abs(self.v_joined) > JOIN_THRESHOLD_V):
+                loop.start_from(self.v_joined, feedback, self.ramp_s)
+        else:
+            dt = min((t_ns - self.last_ns) * 1e-9, MAX_DT_STEPS * self.nominal_dt)
+            if loop.ramping:
+                dt = min(dt, self.nominal_dt)
+                v = stack_voltage
+                if math.isfinite(v) and abs(v - loop.drive) > JOIN_FOLLOW_V:
+                    # The plant still steps at its safe voltage, or refuses our first drives
+                    # as stale: the integral would wind up on an error no drive of ours
+                    # acted on (measured: 43 V after 27 such samples, then a 19 V jump).
+                    self.rejoins += 1
+                    self.rejoined_from = (v, loop.drive)
+                    loop.start_from(v, feedback, self.ramp_s)
+        try:
+            return loop.step(dt, ref_displacement=ref_displacement, ref_voltage=ref_voltage,
+                             feedforward=feedforward, feedback=feedback)
+        finally:
+            self.last_ns = t_ns
+
+
 def _need(value, what):
     if not math.isfinite(value):
         raise ValueError(f'{what} missing or non-finite')

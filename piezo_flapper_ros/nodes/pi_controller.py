@@ -16,7 +16,7 @@ from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_
                      lockstep_subscription, MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param,
                      ParameterSet, REALTIME_RATE_HZ, run_node, stamp_to_ns)
 from ..core import thesis
-from ..core.loop import LoopController, MODES
+from ..core.loop import LoopController, MODES, StampedLoop
 from ..core.pi import ANTIWINDUP, PIGains
 
 _G = PIGains()
@@ -43,11 +43,11 @@ SPECS = [
           "plant's default, 10 kHz in simulated time, 1 kHz in real time)", 'Hz',
           'plant_simulator.control_rate', min=0.0, max=1e5, read_only=True),
     Param('max_sample_age_s', 0.05, 'Real time: a measurement older than this on arrival '
-          '(node clock minus its stamp) is skipped unanswered: the plant refuses a drive that '
-          "late as stale (plant_simulator's and hardware_bridge's command_timeout_s), and a "
-          'controller answering a backlog in order never catches up (0: answer every '
-          'sample; simulated time: never skipped)', 's', 'plant_simulator.command_timeout_s',
-          min=0.0, max=10.0),
+          '(node clock minus the time it was published) is skipped unanswered: the plant '
+          "refuses a drive that late as stale (plant_simulator's and hardware_bridge's "
+          'command_timeout_s), and a controller answering a backlog in order never catches '
+          'up (0: answer every sample; simulated time: never skipped)', 's',
+          'plant_simulator.command_timeout_s', min=0.0, max=10.0),
     Param('join_ramp_s', 0.2, 'A joining controller (join_held_voltage) takes its reference from '
           'the displacement measured at the join to the true one over this time, so a '
           'restart after a watchdog fault comes back along a ramp, not with a step '
@@ -69,18 +69,6 @@ SPECS = [
 # give phase margin >= 55 deg, gain margin >= 8.7 dB with one period of delay.
 REALTIME_GAINS = {1000.0: {'kp': 1.0e6, 'ki': 1.5e9}, 500.0: {'kp': 5.0e5, 'ki': 5.0e8}}
 
-# A fresh run starts with the stack at 0 V and the first drive is kp*e + ff, as in
-# core.loop.simulate; a stack holding more than this is a running plant the controller
-# joins, and its first drive then equals the held voltage (bumpless restart).
-JOIN_THRESHOLD_V = 1e-3
-# While a join's ramp is under way, a stack voltage further than this from the last drive
-# means the plant is not applying our drives (yet): each applied drive shows in the next
-# sample within the amplifier's lag, and the ramp's drive steps stay well below 1 V.
-JOIN_FOLLOW_V = 1.0
-# Longest step (in nominal periods) the integral advances by in one go: a real-time tick
-# that ran late integrates a few periods; a restart or a cut may leave seconds.
-MAX_DT_STEPS = 10
-
 
 def gains_from(values):
     return PIGains(values['kp'], values['ki'], values['u_min'], values['u_max'],
@@ -97,18 +85,22 @@ class PIControllerNode(Node):
         self.sim_time = self.get_parameter('use_sim_time').value
         if rate <= 0.0:
             rate = LOCKSTEP_RATE_HZ if self.sim_time else REALTIME_RATE_HZ
-        self.nominal_dt = 1.0 / rate
+        rule = self.params['join_held_voltage']
+        if rule == 'auto':
+            # A fresh simulated run starts as core.loop.simulate does; in real time the
+            # controller always joins what the stack holds.
+            rule = 'held' if self.sim_time else 'always'
+        self.stepper = StampedLoop(self.loop, 1.0 / rate, rule, self.params['join_ramp_s'])
         self.meas = {}      # stamp ns -> feedback (m)
         self.refs = {}      # stamp ns -> (displacement m, voltage V)
         self.ffs = {}       # stamp ns -> feedforward V
-        self.last_ns = None
         self.last_drive = None
-        self.v_joined = 0.0
         self.v_meas = {}    # stamp ns -> the stack's voltage (V), while joining
-        self.rejoins = 0    # joins repeated while the stack did not follow our drives
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'drive')
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
+        # Real time: with the message info, for the time each sample was published.
+        lockstep_subscription(self, JointState, 'measurement', self._on_measurement
+                              if self.sim_time else self._on_measurement_info)
         lockstep_subscription(self, JointState, 'reference', self._on_reference)
         lockstep_subscription(self, JointState, 'feedforward', self._on_feedforward)
 
@@ -119,14 +111,18 @@ class PIControllerNode(Node):
 
     def _apply(self, changed):
         self.loop.pi.set_gains(gains_from(self.params.values))
+        self.stepper.ramp_s = self.params['join_ramp_s']
         if 'mode' in changed:
             self.loop.set_mode(changed['mode'])
 
     # A malformed message is refused whole and does not use up its stamp: the real
     # message for that step still counts when it comes.
-    def _on_measurement(self, msg):
+    def _on_measurement_info(self, msg, info):
+        self._on_measurement(msg, info.get('source_timestamp') or None)
+
+    def _on_measurement(self, msg, published_ns=None):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if t_ns == self.last_ns and self.last_drive is not None:
+        if t_ns == self.stepper.last_ns and self.last_drive is not None:
             # The plant re-sent a stalled step: its drive was lost (e.g. the plant's
             # subscription matched us late). Answer it again; the state is not touched.
             self.pub.publish(self.last_drive)
@@ -136,15 +132,19 @@ class PIControllerNode(Node):
             # Measured (docs/faults.md): a controller restarted into a running real-time
             # graph was handed samples up to 1.9 s old, queued while it started; answered
             # in order, every drive is stale at the plant and it falls further behind.
-            age = self.get_clock().now().nanoseconds - t_ns
+            # The age counts from when the sample was published, not from its stamp: a
+            # target's clock (hardware_bridge stamps epoch + seq x period) falls behind
+            # the host's by every tick it overran, and that is no backlog here.
+            now = self.get_clock().now().nanoseconds
+            age = now - (published_ns if published_ns is not None else t_ns)
             if age > max_age * 1e9:
                 self.guard.reject('stale_sample_skipped', f'{age * 1e-6:.1f} ms old')
                 return
         fb = self.guard.value(entry(msg, self.params['feedback'], 'position'),
                               MAX_DISPLACEMENT_M, 'feedback')
-        if math.isfinite(fb) and self.guard.stamp(t_ns, self.last_ns):
+        if math.isfinite(fb) and self.guard.stamp(t_ns, self.stepper.last_ns):
             self.meas[t_ns] = fb
-            if self.last_ns is None or self.loop.ramping:
+            if self.stepper.needs_stack_voltage:
                 # The voltage the stack holds: a controller joining a running plant
                 # (restarted after a crash) starts from it, and follows it while it ramps.
                 v = entry(msg, self.params['feedback'], 'effort')
@@ -163,23 +163,16 @@ class PIControllerNode(Node):
             ok = math.isfinite(self.guard.value(disp, MAX_DISPLACEMENT_M, 'reference'))
         else:
             ok = math.isfinite(self.guard.value(volt, MAX_VOLTAGE_V, 'reference'))
-        if ok and self.guard.stamp(t_ns, self.last_ns):
+        if ok and self.guard.stamp(t_ns, self.stepper.last_ns):
             self.refs[t_ns] = (disp, volt)
             self._try_step()
 
     def _on_feedforward(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
         v = self.guard.value(entry(msg, 'feedforward', 'effort'), MAX_VOLTAGE_V, 'feedforward')
-        if math.isfinite(v) and self.guard.stamp(t_ns, self.last_ns):
+        if math.isfinite(v) and self.guard.stamp(t_ns, self.stepper.last_ns):
             self.ffs[t_ns] = v
             self._try_step()
-
-    def _joins(self):
-        rule = self.params['join_held_voltage']
-        if rule != 'auto':
-            return rule == 'always'
-        return (not self.get_parameter('use_sim_time').value
-                or abs(self.v_joined) > JOIN_THRESHOLD_V)
 
     def _try_step(self):
         need_ff = self.loop.mode in ('feedforward', 'pi_feedforward')
@@ -190,45 +183,21 @@ class PIControllerNode(Node):
                 # Incomplete: wait for it, but not in front of a newer complete step (its
                 # reference was lost in a link cut; blocking on it would stall for good).
                 continue
-            dt = (t_ns - self.last_ns) * 1e-9 if self.last_ns is not None else self.nominal_dt
-            # A gap in the samples (a stall, a link cut, samples skipped) must not
-            # integrate the error over its whole length in one step: at most MAX_DT_STEPS
-            # periods (lockstep steps are exactly one period, so this never acts there).
-            dt = min(dt, MAX_DT_STEPS * self.nominal_dt)
-            if self.loop.ramping:
-                # A joining controller's first samples come irregularly (its start-up
-                # backlog, stale ones skipped): a gap integrated in one go would step the
-                # drive (measured: 6.3 V after a real-time restart). One period per step.
-                dt = min(dt, self.nominal_dt)
             disp, volt = self.refs[t_ns]
-            v_now = self.v_meas.get(t_ns, math.nan)
-            if self.last_ns is None:
-                self.v_joined = v_now if math.isfinite(v_now) else 0.0
-                if self._joins():
-                    self.loop.start_from(self.v_joined, self.meas[t_ns],
-                                         self.params['join_ramp_s'])
-            elif (self.loop.ramping and math.isfinite(v_now)
-                    and abs(v_now - self.loop.drive) > JOIN_FOLLOW_V):
-                # The stack does not follow our drives yet: the plant still steps at its
-                # safe voltage, or refuses our first drives as stale. Join again from what
-                # it holds, or the integral winds up on an error no drive of ours acted on
-                # (measured: 43 V after 27 such samples, then a 19 V jump when the plant
-                # took the drives).
-                if self.rejoins == 0:
-                    self.get_logger().info(
-                        f'the stack holds {v_now:.3f} V, not our last drive '
-                        f'{self.loop.drive:.3f} V: joining again until it follows')
-                self.rejoins += 1
-                self.loop.start_from(v_now, self.meas[t_ns], self.params['join_ramp_s'])
+            rejoins = self.stepper.rejoins
             try:
-                u = self.loop.step(dt, ref_displacement=disp, ref_voltage=volt,
-                                   feedforward=self.ffs.get(t_ns, math.nan),
-                                   feedback=self.meas[t_ns])
+                u = self.stepper.step(t_ns, self.meas[t_ns], self.v_meas.get(t_ns, math.nan),
+                                      ref_displacement=disp, ref_voltage=volt,
+                                      feedforward=self.ffs.get(t_ns, math.nan))
             except ValueError as e:
                 # Hold the last drive rather than stall the plant or pass a bad value on.
                 self.guard.reject('step_held', str(e))
                 u = self.loop.drive
-            self.last_ns = t_ns
+            if rejoins == 0 and self.stepper.rejoins:
+                v_now, drive = self.stepper.rejoined_from
+                self.get_logger().info(
+                    f'the stack holds {v_now:.3f} V, not our last drive {drive:.3f} V: '
+                    'joining again until it follows')
             skipped = sum(1 for k in self.meas if k < t_ns)
             if skipped:
                 self.guard.reject('incomplete_step_skipped', f'{skipped} before t = {t_ns}')

@@ -147,6 +147,10 @@ RUN_SPECS = [
     Param('clock_period_s', 1e-3, 'Lockstep: publish /clock every this much plant time (the '
           'other nodes pair by stamp, so their clocks only need to follow, not lead)', 's',
           'docs/performance.md', min=0.0, max=1.0, read_only=True),
+    Param('publish_applied', False, 'Publish `applied_drive`: for every control interval, '
+          'the voltage in force over it and the age of the sample it answered (the run\'s '
+          'real-time timing, interval by interval, for the bag)', '', 'docs/performance.md',
+          read_only=True),
     Param('diagnostics_period_s', 0.1, 'Period of the diagnostics message (plant time)', 's',
           '', min=1e-3, max=100.0),
 ]
@@ -154,6 +158,11 @@ RUN_SPECS = [
 # `measurement` entries (position: m, m, 1 on charge drive, s since the run's first sample;
 # effort: the stack voltage in every entry).
 MEASUREMENT_NAMES = ('strain_gauge', 'laser', 'charge_drive', RUN_TIME)
+# `applied_drive` entries, one message per control interval [t_j, t_j+1), stamped t_j:
+# drive (effort: V in force; position: t_j minus the stamp of the sample it answers, s; nan
+# for the safe voltage, or the 0 V before any drive) and sample (position: 1 when the sample
+# stamped t_j was published, 0 when a late tick skipped it).
+APPLIED_NAMES = ('drive', 'sample')
 # Real-time figures (latency, tick lag) are percentiles over this many recent samples.
 _WINDOW = 5000
 
@@ -215,6 +224,8 @@ class PlantSimulator(Node):
         self.clock_pub = self.create_publisher(Clock, '/clock', 10) if self.lockstep else None
         self.meas_pub = lockstep_publisher(self, JointState, 'measurement')
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
+        self.applied_pub = (lockstep_publisher(self, JointState, 'applied_drive')
+                            if self.params['publish_applied'] else None)
         if self.lockstep:
             lockstep_subscription(self, JointState, 'drive', self._on_drive)
         else:
@@ -319,6 +330,7 @@ class PlantSimulator(Node):
             # Simulated time goes on at safe_voltage, one step a poll, so the bag shows
             # the stack discharging and the controller keeps getting fresh samples.
             self.command = self.params['safe_voltage']
+            self._record_applied(self._t_ns(), None)
             self._plant_step(self.command)
             self.k += 1
             self.counts['steps'] += 1
@@ -329,6 +341,15 @@ class PlantSimulator(Node):
             self.counts['republished'] += 1
             self._publish_step(force_clock=True)
             self._last_progress = now
+
+    def _record_applied(self, t_ns, answered_ns, published=True):
+        # What the amplifier got over [t_ns, t_ns + dt): the bag then shows each late or
+        # safe interval, which the counts in `diagnostics` only sum up.
+        if self.applied_pub is None:
+            return
+        age = math.nan if answered_ns is None else (t_ns - answered_ns) * 1e-9
+        self.applied_pub.publish(joint_state(t_ns, APPLIED_NAMES, (age, float(published)),
+                                             (self.command, math.nan)))
 
     def _plant_step(self, v):
         n = self.plant.handover_count
@@ -375,6 +396,7 @@ class PlantSimulator(Node):
                 self.counts['stale_commands'] += 1
                 return
             self.command = v
+            self._record_applied(current, current)
             self._plant_step(v)
             self.k += 1
             self.counts['steps'] += 1
@@ -470,7 +492,9 @@ class PlantSimulator(Node):
                     self.fault = ''
                     self.get_logger().info('drives back: leaving the safe state')
                     self._publish_diagnostics(self.stamp_ns)
+            answered = self._cmd_stamp if self._cmd_stamp >= 0 else None
             if deadline - self._last_command_ns > timeout_ns:
+                answered = None
                 if not self.fault:
                     self.counts['timeouts'] += 1
                     self.fault = 'command timeout'
@@ -485,6 +509,8 @@ class PlantSimulator(Node):
             self._applied_step_max = max(self._applied_step_max,
                                          abs(self.command - self._last_applied))
             self._last_applied = self.command
+            start = deadline - self.dt_ns
+            self._record_applied(start, answered, start == prev)
             self._plant_step(self.command)
             self.k += 1
             self.counts['steps'] += 1
