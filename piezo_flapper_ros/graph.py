@@ -8,6 +8,7 @@ each node is `python -m piezo_flapper_ros.nodes.<node> --ros-args --params-file 
 
 import os
 import signal
+import struct
 import subprocess
 import sys
 import tempfile
@@ -396,31 +397,66 @@ class Client:
 
 
 class Collector:
-    """Keep the messages of some topics of one actuator, by topic, as they arrive."""
+    """Keep the messages of some topics of one actuator, by topic, as they arrive.
 
-    def __init__(self, client, namespace='', topics=('measurement',), end_ns=None):
+    raw=True keeps them serialised and deserialises on reading `messages`: a runner
+    beside a real-time graph then costs the loop's CPU only the copies.
+    """
+
+    def __init__(self, client, namespace='', topics=('measurement',), end_ns=None,
+                 raw=False):
         from sensor_msgs.msg import JointState
-        from .nodes.common import lockstep_subscription
-        self.messages = {t: [] for t in topics}
+        from .nodes.common import LOCKSTEP_QOS, lockstep_subscription
+        self._messages = {t: [] for t in topics}
+        self._raw = {t: [] for t in topics} if raw else None
         self.last_stamp_ns = -1
         # A stamp past the run's end is nobody's real sample: it must not end the wait.
         self.end_ns = end_ns
-        self.subscriptions = [
-            lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
-                                  lambda m, t=topic: self._on(t, m))
-            for topic in topics]
+        if raw:
+            self.subscriptions = [
+                client.node.create_subscription(JointState, f'{namespace}/{topic}',
+                                                lambda m, t=topic: self._on_raw(t, m),
+                                                LOCKSTEP_QOS, raw=True)
+                for topic in topics]
+        else:
+            self.subscriptions = [
+                lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
+                                      lambda m, t=topic: self._on(t, m))
+                for topic in topics]
+
+    @property
+    def messages(self):
+        """{topic: [message]} in arrival order."""
+        if self._raw is not None:
+            from rclpy.serialization import deserialize_message
+            from sensor_msgs.msg import JointState
+            for topic, chunks in self._raw.items():
+                self._messages[topic].extend(deserialize_message(c, JointState)
+                                             for c in chunks)
+                chunks.clear()
+        return self._messages
 
     def matched(self):
         """Return True once every subscription has met its publisher (nothing is missed)."""
         return all(s.get_publisher_count() > 0 for s in self.subscriptions)
 
     def _on(self, topic, msg):
-        self.messages[topic].append(msg)
+        self._messages[topic].append(msg)
         if topic == 'measurement':
             s = msg.header.stamp
-            t = s.sec * 1_000_000_000 + s.nanosec
-            if self.end_ns is None or t <= self.end_ns:
-                self.last_stamp_ns = max(self.last_stamp_ns, t)
+            self._saw(s.sec * 1_000_000_000 + s.nanosec)
+
+    def _on_raw(self, topic, data):
+        self._raw[topic].append(data)
+        if topic == 'measurement':
+            # CDR: a 4-byte encapsulation header (its second byte 1: little endian),
+            # then the header's stamp, int32 sec and uint32 nanosec.
+            sec, nsec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+            self._saw(sec * 1_000_000_000 + nsec)
+
+    def _saw(self, t):
+        if self.end_ns is None or t <= self.end_ns:
+            self.last_stamp_ns = max(self.last_stamp_ns, t)
 
 
 def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, linger_s=None):

@@ -145,6 +145,32 @@ def test_start_s_holds_the_reference_and_cycle_0_starts_with_the_waveform():
     assert inner_mean(_hysteresis(col)) <= thesis.TABLE16[10.0][1]
 
 
+def test_raw_collector_keeps_what_a_deserialising_one_does():
+    # Collector(raw=True) (the real-time runners' choice) against the plain one, side by
+    # side on the same run: the same messages in the same order, the same last stamp.
+    topics = ('measurement', 'drive', 'analysis')
+    client = Client()
+    graph = Graph(_params(1))
+    try:
+        graph.start()
+        plain = Collector(client, '', topics)
+        raw = Collector(client, '', topics, raw=True)
+        client.wait_for_graph(graph, timeout=60.0)
+        assert client.spin_until(lambda: plain.matched() and raw.matched(), 30.0)
+        run_lockstep(client, graph, int(round(RATE / F)) * DT_NS, plain, 300.0)
+        assert client.spin_until(lambda: all(
+            c.messages['analysis'] for c in (plain, raw)), 30.0)
+        client.spin_until(lambda: False, 0.5)
+    finally:
+        graph.stop()
+        client.close()
+    for topic in topics:
+        a, b = plain.messages[topic], raw.messages[topic]
+        assert len(a) > 0 and len(b) == len(a), topic
+        assert all(x == y for x, y in zip(a, b)), topic
+    assert raw.last_stamp_ns == plain.last_stamp_ns > 0
+
+
 def test_processes_give_bit_identical_results_to_composed():
     cycles = 2
     composed = _run(_params(cycles), cycles=cycles)

@@ -38,6 +38,7 @@ from piezo_flapper_ros.nodes import pi_controller, reference_generator
 from piezo_flapper_ros.nodes.common import LOCKSTEP_QOS, stamp_to_ns
 from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 500.0           # Hz, module docstring
@@ -247,6 +248,7 @@ class AppliedRecord:
             m = deserialize_message(data, JointState)
             j, rem = divmod(stamp_to_ns(m.header.stamp) - t0_ns, DT_NS)
             assert rem == 0 and 0 <= j < steps and answered[j] == -2, 'not one per interval'
+            assert list(m.name) == list(APPLIED_NAMES)
             age = m.position[0]
             volts[j] = m.effort[0]
             answered[j] = -1 if math.isnan(age) else j - int(round(age / DT))
@@ -686,7 +688,8 @@ class Loop:
                                nodes=('reference_generator', 'pi_controller'))
             self.graph.start()
             _realtime(self.graph)
-        self.collector = Collector(self.client, '', collect) if collect else None
+        # Serialised until read (Collector raw): this runner shares the 2 cores.
+        self.collector = Collector(self.client, '', collect, raw=True) if collect else None
         self.diag = Diagnostics(self.client)
         assert self.client.spin_until(
             lambda: self.client.node.count_subscribers('/measurement') >= listeners

@@ -332,7 +332,9 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
         graph.start()
         for p in graph.procs.values():
             _fifo(p.pid)
-        col = Collector(client, '', ('measurement', 'drive', 'analysis'))
+        # Serialised until read: deserialising 1000 messages a second here would take the
+        # CPU the restarted analyzer needs to start beside the real-time loop.
+        col = Collector(client, '', ('measurement', 'drive', 'analysis'), raw=True)
         diag = PlantDiagnostics(client)
         client.wait_for_graph(graph, 60.0)
         assert client.spin_until(col.matched, 30.0)

@@ -115,11 +115,11 @@ class PIControllerNode(Node):
         if 'mode' in changed:
             self.loop.set_mode(changed['mode'])
 
-    # A malformed message is refused whole and does not use up its stamp: the real
-    # message for that step still counts when it comes.
     def _on_measurement_info(self, msg, info):
         self._on_measurement(msg, info.get('source_timestamp') or None)
 
+    # A malformed message is refused whole and does not use up its stamp: the real
+    # message for that step still counts when it comes.
     def _on_measurement(self, msg, published_ns=None):
         t_ns = stamp_to_ns(msg.header.stamp)
         if t_ns == self.stepper.last_ns and self.last_drive is not None:
