@@ -128,7 +128,10 @@ def test_adaptive_runs_are_bit_identical_composed_and_as_processes():
 
 
 def test_adaptive_estimate_freezes_resets_and_refuses_a_non_invertible_seed():
-    f, cycles = 10.0, 3
+    # 5 cycles, 0.5 s, though the events are at 0.1 and 0.2 s: they go by the stamps this
+    # runner has seen, which may lag the plant (one CI run here reset at the end of a
+    # 0.3 s run, and no row adapted after it).
+    f, cycles = 10.0, 5
     params = _params(f, cycles, {**_bw(SEED), 'adaptive': True}, _bw(PLANT_SET))
     events = {}
     col_ref = []
