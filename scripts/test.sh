@@ -3,4 +3,6 @@
 set -euo pipefail
 source "$(dirname "$0")/venv.sh"
 cd "$repo"
-exec python -m pytest test "$@"
+# -rs: a skip says why in the summary (the real-time tests skip on a host that
+# does not keep its deadlines).
+exec python -m pytest -rs test "$@"
