@@ -406,23 +406,17 @@ class Collector:
     def __init__(self, client, namespace='', topics=('measurement',), end_ns=None,
                  raw=False):
         from sensor_msgs.msg import JointState
-        from .nodes.common import LOCKSTEP_QOS, lockstep_subscription
+        from .nodes.common import lockstep_subscription
         self._messages = {t: [] for t in topics}
         self._raw = {t: [] for t in topics} if raw else None
         self.last_stamp_ns = -1
         # A stamp past the run's end is nobody's real sample: it must not end the wait.
         self.end_ns = end_ns
-        if raw:
-            self.subscriptions = [
-                client.node.create_subscription(JointState, f'{namespace}/{topic}',
-                                                lambda m, t=topic: self._on_raw(t, m),
-                                                LOCKSTEP_QOS, raw=True)
-                for topic in topics]
-        else:
-            self.subscriptions = [
-                lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
-                                      lambda m, t=topic: self._on(t, m))
-                for topic in topics]
+        on = self._on_raw if raw else self._on
+        self.subscriptions = [
+            lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
+                                  lambda m, t=topic: on(t, m), raw=raw)
+            for topic in topics]
 
     @property
     def messages(self):
@@ -449,9 +443,9 @@ class Collector:
     def _on_raw(self, topic, data):
         self._raw[topic].append(data)
         if topic == 'measurement':
-            # CDR: a 4-byte encapsulation header (its second byte 1: little endian),
-            # then the header's stamp, int32 sec and uint32 nanosec.
-            sec, nsec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+            # CDR: a 4-byte encapsulation header (its second byte odd: little endian,
+            # XCDR1 and XCDR2 alike), then the header's stamp, int32 sec, uint32 nanosec.
+            sec, nsec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
             self._saw(sec * 1_000_000_000 + nsec)
 
     def _saw(self, t):

@@ -49,15 +49,21 @@ checks: []
 
 
 def _bag_counts(path):
-    """Per-topic message counts read back from the bag, plant samples, fault diagnostics."""
+    """Per-topic message counts read back from the bag, plant samples, fault diagnostics.
+
+    Also {stamp: log time of its first arrival} of the plant samples (a stalled step is
+    re-sent): the wall time, as the recorder saw it, each step was published.
+    """
     counts, samples, faults, clears = {}, [], [], []
     drives = []
+    first_log = {}
     with open_bag(path) as bag:
         for topic, msgtype, t_log, raw in bag.messages():
             counts[topic] = counts.get(topic, 0) + 1
             if topic == '/measurement':
                 stamp, _, _, effort = decode_joint_state(raw)
                 samples.append((stamp, effort[0]))
+                first_log.setdefault(stamp, t_log)
             elif topic == '/drive':
                 drives.append(decode_joint_state(raw)[3][0])
             elif topic == '/diagnostics':
@@ -74,7 +80,7 @@ def _bag_counts(path):
     assert all(-20.0 <= v <= 150.0 for v in drives)
     assert samples
     assert all(-20.0 <= v <= 150.0 for _, v in samples)
-    return counts, samples, faults, clears
+    return counts, samples, faults, clears, first_log
 
 
 def _run_and_kill(tmp_path, node):
@@ -110,7 +116,7 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
     assert died.t_sim_s >= KILL_AT_S and 'closed' in line
     assert os.path.exists(os.path.join(os.path.dirname(died.bag), 'fault.json'))
     # Nothing the recorder received is missing from the bag (its counters vs read back).
-    counts, samples, faults, clears = _bag_counts(died.bag)
+    counts, samples, faults, clears, first_log = _bag_counts(died.bag)
     received = died.recorder['received']
     assert {t: counts.get(t, 0) for t in received} == received
     assert sum(counts.values()) == died.recorder['written']
@@ -126,13 +132,21 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
     in_loop = node in ('reference_generator', 'bouc_wen_compensator', 'pi_controller')
     if in_loop:
         # The loop is broken: the plant's watchdog raises 'command timeout' no sooner
-        # than lockstep_watchdog_s after the last drive (which came before the kill;
-        # 10 ms is the most a drive in flight at the kill can land after it).
+        # than lockstep_watchdog_s after it published the step no drive answered, which
+        # is before the kill, or at it (a drive in flight at the kill can land after
+        # it): the fault is stamped with that step. Timed from the step,
+        # not the kill: a loaded host had stalled the loop 0.1 s before the kill once
+        # (fault 0.899 s after the kill).
         assert faults, 'no command-timeout fault recorded'
         kill_to_fault = (faults[0][0] - state['killed_ns']) * 1e-9
-        print(f'\n{node}: kill -> fault diagnostics {kill_to_fault:.3f} s '
-              f'(watchdog {WATCHDOG_S} s); recorder {died.recorder["written"]} messages')
-        assert kill_to_fault >= WATCHDOG_S - 0.01
+        step_to_fault = (faults[0][0] - first_log[faults[0][1]]) * 1e-9
+        print(f'\n{node}: kill -> fault diagnostics {kill_to_fault:.3f} s, its step -> '
+              f'fault {step_to_fault:.3f} s (watchdog {WATCHDOG_S} s); recorder '
+              f'{died.recorder["written"]} messages')
+        # (Both log times are the recorder's arrival times: 50 ms for its own lag, which
+        # differs between the step's arrival and the fault's; measured up to 11 ms.)
+        assert first_log[faults[0][1]] <= state['killed_ns'] + 50_000_000
+        assert step_to_fault >= WATCHDOG_S - 0.05
         # From the fault on the plant steps at safe_voltage: the piezo voltage the
         # measurement reports reaches it (the amplifier's ~kHz bandwidth settles it
         # within a few 0.1 ms steps, docs/model.md).

@@ -35,7 +35,7 @@ from piezo_flapper_ros.core.plant import Plant, PlantParams
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes import pi_controller, reference_generator
-from piezo_flapper_ros.nodes.common import LOCKSTEP_QOS, stamp_to_ns
+from piezo_flapper_ros.nodes.common import lockstep_subscription, stamp_to_ns
 from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
 from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
@@ -70,9 +70,10 @@ STALE_NS = int(round(_default(pi_controller.SPECS, 'max_sample_age_s') * 1e9)) -
 # The model of a run whose settle period met a stall takes over this long before the
 # sine (_exact_spans); a stall closer to the sine's start resyncs in the sine.
 SETTLE_MARGIN_N = int(round(0.1 * RATE))
-# Resync at least the join ramp and 10 periods after a stall: a controller that
-# skipped samples during its ramp is still ramping that much longer.
-RAMP_N = int(round(JOIN_RAMP_S * RATE)) + 10
+# Resync at least two join ramps and 10 periods after a stall: a controller that met a
+# stall in its ramp may join again once the stack follows (measured: 21 samples after
+# the stall), and its new ramp then runs its full length.
+RAMP_N = int(round(2 * JOIN_RAMP_S * RATE)) + 10
 # The plant model's internal rate, plant_simulator's and the emulator's alike: its
 # integration is on the loop's critical path (test_realtime.py: the figure moves by
 # 1e-4 points from 100 kHz).
@@ -230,8 +231,8 @@ class AppliedRecord:
 
     def __init__(self, client):
         self.raw = []
-        self.sub = client.node.create_subscription(JointState, '/applied_drive',
-                                                   self.raw.append, LOCKSTEP_QOS, raw=True)
+        self.sub = lockstep_subscription(client.node, JointState, '/applied_drive',
+                                         self.raw.append, raw=True)
 
     def timing(self, t0_ns, steps):
         """Return (volts, answered, published, clock) per interval / sample from t0_ns.
@@ -346,9 +347,9 @@ def _reference_samples(n):
 
 
 def _figure(t, x, y, published):
-    """The analyzer's per-cycle figures from the samples it received (the published ones)."""
-    return [c.hysteresis_percent for c in analyze_cycles(
-        t[published] - START_S, x[published], y[published], 1.0 / F, ref=x[published])]
+    """{cycle: figure} as the analyzer makes them from the samples it received."""
+    return {c.index: c.hysteresis_percent for c in analyze_cycles(
+        t[published] - START_S, x[published], y[published], 1.0 / F, ref=x[published])}
 
 
 def _replay(volts, published):
@@ -549,11 +550,14 @@ def _explained(name, analysis, timing, steps, estop=False, resync_after=True):
     drive the graph's controller sent, and so the figures.
     """
     volts, answered, published, clock = timing
-    h = [m.position[1] for m in analysis]
+    # By the cycle each message names (a cycle whose boundary samples a late tick
+    # skipped is dropped, by the analyzer and by analyze_cycles alike).
+    h = {int(m.position[0]): m.position[1] for m in analysis}
     replay, y = _replay(volts, published)
     # Cycles the analyzer closed before the end of the record (it may close the last
     # one without its last sample).
-    good = [i for i in range(len(h)) if START_N + (i + 1) * PERIOD_N < steps]
+    good = sorted(i for i in h if START_N + (i + 1) * PERIOD_N < steps)
+    assert set(good) <= set(replay), (sorted(h), sorted(replay))
     assert np.allclose([replay[i] for i in good], [h[i] for i in good], rtol=0.0, atol=1e-6)
     # The bridge's watchdog sends safe commands answering the newest sample: no span
     # resyncs after a stall it may have fired in.
@@ -568,12 +572,14 @@ def _explained(name, analysis, timing, steps, estop=False, resync_after=True):
         stop = int(cross[0]) + 2
         spans = [(r, a, min(b, stop)) for r, a, b in spans if a < stop]
     model, u, _ = _core_timed(answered, volts, published, spans)
-    gaps = [0.0]
+    gaps = [np.zeros(1)]
     for _, first, end in spans:
         j = np.arange(first, min(end, steps))
         j = j[answered[j] >= 0]
-        gaps.extend(np.abs(u[answered[j]] - volts[j]))
-    worst = float(max(gaps))
+        gaps.append(np.abs(u[answered[j]] - volts[j]))
+    gaps = np.concatenate(gaps)
+    # (a drive the model never made, nan, must fail too)
+    worst = float(np.max(gaps)) if np.isfinite(gaps).all() else math.inf
     report = (f'{name}: spans {[(a, b) for _, a, b in spans]} of {steps} (resync at '
               f'{[r[0] for r, _, _ in spans if r is not None]}), '
               f'{int(np.count_nonzero(answered[:steps] != np.arange(steps)))} intervals '
@@ -581,13 +587,21 @@ def _explained(name, analysis, timing, steps, estop=False, resync_after=True):
               f'|model drive - applied| max {worst:.3g} V')
     print(report)
     assert worst <= 1e-6, report
-    span = [i for i in good if any(START_N + i * PERIOD_N >= a
-                                   and START_N + (i + 1) * PERIOD_N < b for _, a, b in spans)]
+    span = [i for i in good if i in model and any(
+        START_N + i * PERIOD_N >= a and START_N + (i + 1) * PERIOD_N < b for _, a, b in spans)]
     assert np.allclose([model[i] for i in span], [h[i] for i in span], rtol=0.0, atol=1e-6)
     return h, model, span, report
 
 
-def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tmp_path):
+def test_table16_1hz_on_simulator_and_on_bridge_is_the_core_loop_under_each_runs_timing(
+        tmp_path):
+    """The same Table 16 1 Hz point on plant_simulator and on hardware_bridge + emulator.
+
+    Shown exactly for each run: its analyzer's figures are the physics of what the stack
+    got, and the core loop under the run's recorded timing sends, interval by interval,
+    the drives the graph sent. So the two plants' figures differ by their timing only,
+    and agree within the sum of the two runs' jitter effects (asserted, and printed).
+    """
     steps = int(round((START_S + CYCLES / F) * RATE))
     n = steps + 1
     an_br, diag_br, timing_br = _run_scenario(tmp_path, 'hardware_bridge')
@@ -620,7 +634,7 @@ def test_table16_1hz_same_hysteresis_on_simulator_and_on_bridge_with_emulator(tm
     # run's own timing (checked exactly above), so they meet it where the host keeps
     # the deadlines: a command held 20-40 ms on the sine's steep part alone moved one
     # cycle here by 2.3 points (printed, not asserted: the host decides it).
-    assert max(h0[:CYCLES]) < thesis.SPEC_HYSTERESIS_PERCENT
+    assert sorted(h0) == list(range(CYCLES)) and max(h0.values()) < thesis.SPEC_HYSTERESIS_PERCENT
     if not cycles:
         # A stale stretch (a command in force STALE_NS old or more) in every cycle of
         # one run: the controller may have skipped samples there, and such a cycle is

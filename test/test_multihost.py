@@ -256,8 +256,10 @@ def _has_watchdog():
 
 # A short cut, and one longer than Fast DDS's default 20 s participant lease, after which
 # the hosts have dropped each other and must discover each other again (the plant keeps
-# stepping at safe_voltage all along: 100 steps a second, so the long run is longer).
-@pytest.mark.parametrize('cut_s,cycles', [(0.0, 1), (25.0, 4)], ids=['short', 'past_lease'])
+# stepping at safe_voltage all along: 100 steps a second, so the long run is longer: 7
+# cycles leave ~50 s of safe steps after the cut; with 4, 26 s, one CI run here ended
+# at safe_voltage before the rediscovered controller drove again).
+@pytest.mark.parametrize('cut_s,cycles', [(0.0, 1), (25.0, 7)], ids=['short', 'past_lease'])
 def test_cut_link_trips_the_watchdog_and_the_run_resumes(ros_isolation, tmp_path, cut_s,
                                                          cycles):
     if not _has_watchdog():

@@ -44,9 +44,12 @@ def lockstep_publisher(node, msg_type, topic):
                                      use_default_callbacks=False))
 
 
-def lockstep_subscription(node, msg_type, topic, callback):
-    """Create a reliable subscription without the default QoS-event handlers."""
-    return node.create_subscription(msg_type, topic, callback, LOCKSTEP_QOS,
+def lockstep_subscription(node, msg_type, topic, callback, raw=False):
+    """Create a reliable subscription without the default QoS-event handlers.
+
+    raw=True hands the callback the serialised message (bytes).
+    """
+    return node.create_subscription(msg_type, topic, callback, LOCKSTEP_QOS, raw=raw,
                                     event_callbacks=SubscriptionEventCallbacks(
                                         use_default_callbacks=False))
 

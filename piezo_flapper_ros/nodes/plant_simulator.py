@@ -10,7 +10,9 @@ so simulated time goes on and the bag shows the stack discharging; the first dri
 answering any sample published in the fault clears it and lockstep resumes. Without a
 fault none of this touches the run. Real time: the same step on a wall
 timer; a command that has not arrived by the next tick is counted as late and the last
-one is held (the count is published on `diagnostics`).
+one is held (the count is published on `diagnostics`). With `publish_applied`, every
+control interval's command and the age of the sample it answers go out on
+`applied_drive` (after the step's sample), the run's timing interval by interval.
 """
 
 import collections
@@ -226,6 +228,7 @@ class PlantSimulator(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         self.applied_pub = (lockstep_publisher(self, JointState, 'applied_drive')
                             if self.params['publish_applied'] else None)
+        self._applied = []           # applied_drive messages, sent after the sample
         if self.lockstep:
             lockstep_subscription(self, JointState, 'drive', self._on_drive)
         else:
@@ -295,6 +298,9 @@ class PlantSimulator(Node):
                                           (o.strain_gauge, o.laser, charge,
                                            (t_ns - self._t0_ns) * 1e-9),
                                           (o.v_piezo,) * 4))
+        for m in self._applied:
+            self.applied_pub.publish(m)
+        self._applied.clear()
         if self._handover_pending:
             self._handover_pending = False
             self._publish_diagnostics(t_ns)
@@ -344,12 +350,13 @@ class PlantSimulator(Node):
 
     def _record_applied(self, t_ns, answered_ns, published=True):
         # What the amplifier got over [t_ns, t_ns + dt): the bag then shows each late or
-        # safe interval, which the counts in `diagnostics` only sum up.
+        # safe interval, which the counts in `diagnostics` only sum up. Sent after the
+        # step's sample (_publish_step), so the record never delays the loop's deadline.
         if self.applied_pub is None:
             return
         age = math.nan if answered_ns is None else (t_ns - answered_ns) * 1e-9
-        self.applied_pub.publish(joint_state(t_ns, APPLIED_NAMES, (age, float(published)),
-                                             (self.command, math.nan)))
+        self._applied.append(joint_state(t_ns, APPLIED_NAMES, (age, float(published)),
+                                         (self.command, math.nan)))
 
     def _plant_step(self, v):
         n = self.plant.handover_count
