@@ -8,7 +8,6 @@ each node is `python -m piezo_flapper_ros.nodes.<node> --ros-args --params-file 
 
 import os
 import signal
-import struct
 import subprocess
 import sys
 import tempfile
@@ -412,6 +411,9 @@ class Collector:
         self.last_stamp_ns = -1
         # A stamp past the run's end is nobody's real sample: it must not end the wait.
         self.end_ns = end_ns
+        if raw:
+            from .bag.reader import joint_state_stamp_ns
+            self._stamp_of = joint_state_stamp_ns
         on = self._on_raw if raw else self._on
         self.subscriptions = [
             lockstep_subscription(client.node, JointState, f'{namespace}/{topic}',
@@ -443,10 +445,9 @@ class Collector:
     def _on_raw(self, topic, data):
         self._raw[topic].append(data)
         if topic == 'measurement':
-            # CDR: a 4-byte encapsulation header (its second byte odd: little endian,
-            # XCDR1 and XCDR2 alike), then the header's stamp, int32 sec, uint32 nanosec.
-            sec, nsec = struct.unpack_from('<iI' if data[1] & 1 else '>iI', data, 4)
-            self._saw(sec * 1_000_000_000 + nsec)
+            # The bag reader's stamp decoder (little-endian CDR, what every rmw here
+            # writes): the stamp without deserialising the message.
+            self._saw(self._stamp_of(data))
 
     def _saw(self, t):
         if self.end_ns is None or t <= self.end_ns:

@@ -21,7 +21,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 import yaml
 
@@ -35,7 +34,7 @@ from piezo_flapper_ros.core.plant import Plant, PlantParams
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes import pi_controller, reference_generator
-from piezo_flapper_ros.nodes.common import lockstep_subscription, stamp_to_ns
+from piezo_flapper_ros.nodes.common import stamp_to_ns
 from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
 from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
@@ -223,39 +222,28 @@ def _scenario_params():
     }, RATE, 'realtime', listeners=0)
 
 
-class AppliedRecord:
-    """plant_simulator's `applied_drive`, kept serialised until the run is over.
+def _applied_timing(msgs, t0_ns, steps):
+    """(volts, answered, published, clock) per interval / sample from plant_simulator's
+    `applied_drive` messages of the run from t0_ns.
 
-    Deserialising 500 messages a second in this process would take CPU the loop needs.
+    volts[j]: the stack's command over interval j (V); answered[j]: the sample whose
+    drive it is (-1: none, the safe voltage or the 0 V before the first drive);
+    published[i]: sample i was published (a late tick skips some); clock[i]: the
+    wall time of sample i from the first (ns): the grid, as the stamps.
     """
-
-    def __init__(self, client):
-        self.raw = []
-        self.sub = lockstep_subscription(client.node, JointState, '/applied_drive',
-                                         self.raw.append, raw=True)
-
-    def timing(self, t0_ns, steps):
-        """Return (volts, answered, published, clock) per interval / sample from t0_ns.
-
-        volts[j]: the stack's command over interval j (V); answered[j]: the sample whose
-        drive it is (-1: none, the safe voltage or the 0 V before the first drive);
-        published[i]: sample i was published (a late tick skips some); clock[i]: the
-        wall time of sample i from the first (ns): the grid, as the stamps.
-        """
-        volts = np.full(steps, np.nan)
-        answered = np.full(steps, -2)
-        published = np.ones(steps + 1, dtype=bool)      # the last sample has no interval
-        for data in self.raw:
-            m = deserialize_message(data, JointState)
-            j, rem = divmod(stamp_to_ns(m.header.stamp) - t0_ns, DT_NS)
-            assert rem == 0 and 0 <= j < steps and answered[j] == -2, 'not one per interval'
-            assert list(m.name) == list(APPLIED_NAMES)
-            age = m.position[0]
-            volts[j] = m.effort[0]
-            answered[j] = -1 if math.isnan(age) else j - int(round(age / DT))
-            published[j] = m.position[1] == 1.0
-        assert (answered > -2).all(), 'intervals without a record'
-        return volts, answered, published, np.arange(steps + 1, dtype=np.int64) * DT_NS
+    volts = np.full(steps, np.nan)
+    answered = np.full(steps, -2)
+    published = np.ones(steps + 1, dtype=bool)      # the last sample has no interval
+    for m in msgs:
+        j, rem = divmod(stamp_to_ns(m.header.stamp) - t0_ns, DT_NS)
+        assert rem == 0 and 0 <= j < steps and answered[j] == -2, 'not one per interval'
+        assert list(m.name) == list(APPLIED_NAMES)
+        age = m.position[0]
+        volts[j] = m.effort[0]
+        answered[j] = -1 if math.isnan(age) else j - int(round(age / DT))
+        published[j] = m.position[1] == 1.0
+    assert (answered > -2).all(), 'intervals without a record'
+    return volts, answered, published, np.arange(steps + 1, dtype=np.int64) * DT_NS
 
 
 def _run_scenario(tmp_path, plant):
@@ -264,7 +252,7 @@ def _run_scenario(tmp_path, plant):
     The test process listens to `analysis` and `diagnostics` only (and keeps the
     simulator's `applied_drive` serialised): every deserialising subscriber costs CPU the
     loop needs on two cores. timing: (volts, answered, published, clock) as
-    AppliedRecord, from the emulator's per-tick record on the bridge (clock: its ticks'
+    _applied_timing, from the emulator's per-tick record on the bridge (clock: its ticks'
     wall times, which lag the grid by the ticks it overran).
     """
     client = Client()
@@ -290,12 +278,15 @@ def _run_scenario(tmp_path, plant):
             _realtime(graph, PLANT_PRIO, (plant,))
         collector = Collector(client, '', ('analysis',))
         diag = Diagnostics(client, f'/{plant}')
-        record = AppliedRecord(client) if plant == 'plant_simulator' else None
+        # Kept serialised until read: deserialising 500 messages a second here would
+        # take CPU the loop needs.
+        record = (Collector(client, '', ('applied_drive',), raw=True)
+                  if plant == 'plant_simulator' else None)
         client.wait_for_graph(graph, 60.0)
         assert client.spin_until(
             lambda: (plant, '/') in client.node.get_node_names_and_namespaces(), 60.0)
         if record is not None:
-            assert client.spin_until(lambda: record.sub.get_publisher_count() > 0, 30.0)
+            assert client.spin_until(record.matched, 30.0)
         ok = client.set_parameters(f'/{plant}', {'running': True})
         assert ok[0][0], ok
         done = client.spin_until(lambda: diag.count('steps') >= steps, CYCLES / F + 90.0)
@@ -305,7 +296,7 @@ def _run_scenario(tmp_path, plant):
         client.spin_until(lambda: len(collector.messages['analysis']) >= CYCLES - 1, 3.0)
         client.spin_until(lambda: False, 0.5)      # the last cycle and diagnostics
         if record is not None:
-            client.spin_until(lambda: len(record.raw) >= steps, 10.0)
+            client.spin_until(lambda: len(record.messages['applied_drive']) >= steps, 10.0)
     finally:
         graph.stop()
         if bridge is not None:
@@ -323,7 +314,8 @@ def _run_scenario(tmp_path, plant):
         timing = (rec[:, 4] * thesis.AMP_GAIN, answered, np.ones(steps + 1, dtype=bool),
                   clock)
     else:
-        timing = record.timing(diag.statuses[0]['_stamp_ns'], steps)
+        timing = _applied_timing(record.messages['applied_drive'],
+                                 diag.statuses[0]['_stamp_ns'], steps)
     # Kept with the test's files: a failure can be replayed offline (_explained).
     np.savez(tmp_path / f'{plant}_timing.npz', *timing)
     return collector.messages['analysis'], diag, timing
@@ -586,6 +578,9 @@ def _explained(name, analysis, timing, steps, estop=False, resync_after=True):
               f'without their own drive, {int((~published).sum())} samples skipped; '
               f'|model drive - applied| max {worst:.3g} V')
     print(report)
+    # 1e-6 V: the same float operations give the same drive (the bridge's module-volt
+    # scaling rounds at 1e-16 relative, 4e-14 V measured), while one sample the real
+    # controller skipped shifts its later drives by ki*e*dt, ~0.1 V at 0.1 um of error.
     assert worst <= 1e-6, report
     span = [i for i in good if i in model and any(
         START_N + i * PERIOD_N >= a and START_N + (i + 1) * PERIOD_N < b for _, a, b in spans)]

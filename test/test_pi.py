@@ -292,8 +292,9 @@ def test_stamped_loop_joins_again_while_the_stack_does_not_follow():
     s = _stamped('always', ramp_s=0.2, kp=5e5, ki=5e8)
     assert s.step(0, 0.0, 0.0, ref_displacement=10e-6) == 0.0
     assert s.needs_stack_voltage       # along the ramp
-    # The plant holds its safe 0 V for 20 samples: each time it is 1 V or more off the
-    # last drive the controller joins it again, so the drive never runs away.
+    # The plant holds its safe 0 V for 20 samples: each time it is more than JOIN_FOLLOW_V
+    # off the last drive the controller joins it again, so the drive never runs away: at
+    # most JOIN_FOLLOW_V plus one ramp step (below 1 V, the join test above).
     drives = [s.step(k * PERIOD_NS, 0.0, 0.0, ref_displacement=10e-6) for k in range(1, 21)]
     assert s.rejoins > 0 and max(drives) < 2 * JOIN_FOLLOW_V
     # Once the stack follows its drives there is no further re-join.
