@@ -37,3 +37,7 @@
     # Step rate, the same as the plant's: sets the lookahead step [Hz]; read-only;
     # 0: the plant's default, 10 kHz in simulated time, 1 kHz in real time
     control_rate_hz: 0.0
+    # Send the first reference only once this many subscribers see `reference` (the
+    # plant re-sends a step nobody answered, so the start waits) []; 0: no wait.
+    # The graph runner (piezo_flapper_ros.graph) sets 3: compensator, controller, analyzer
+    min_subscribers: 0

@@ -23,6 +23,7 @@ from rclpy.parameter import Parameter
 import yaml
 
 from . import config_path
+from .children import die_with_parent
 from .nodes.common import make_executor
 
 # A service request unanswered this long is sent again on a new client entity (Client._call).
@@ -73,6 +74,9 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1):
     # + the listeners.
     adaptive = bool(out['bouc_wen_compensator'].get('adaptive', False))
     out['plant_simulator'].setdefault('min_subscribers', 3 + adaptive + listeners)
+    # bouc_wen_compensator, pi_controller, hysteresis_analyzer: the first reference
+    # waits for all three (the runner's view of the graph is not theirs).
+    out['reference_generator'].setdefault('min_subscribers', 3)
     return out
 
 
@@ -156,6 +160,8 @@ class Graph:
                '--params-file', pfile]
         if self.namespace:
             cmd += ['-r', f'__ns:={self.namespace}']
+        # A runner killed by a timeout must not leave nodes spinning.
+        cmd = die_with_parent(cmd)
         # Without a log folder the output still goes to a file: a node that dies says
         # why in its last line, which the runner reports (deaths()).
         log = os.path.join(self.log_dir or self._tmp.name, f'{name}.log')
@@ -163,8 +169,7 @@ class Graph:
         self._logs[name] = log
         try:
             self.procs[name] = subprocess.Popen(cmd, env=env, stdout=out, stderr=out,
-                                                start_new_session=True,
-                                                preexec_fn=_die_with_parent)
+                                                start_new_session=True)
         finally:
             out.close()
         return self.procs[name].pid
@@ -283,13 +288,6 @@ def _last_line(path):
         return ''
     lines = [ln for ln in lines if ln]
     return lines[-1][:300] if lines else ''
-
-
-def _die_with_parent():
-    # A runner killed by a timeout must not leave nodes spinning (Linux prctl).
-    import ctypes
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL('libc.so.6', use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 def _domain_id():

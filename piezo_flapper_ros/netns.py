@@ -37,6 +37,8 @@ import signal
 import subprocess
 import time
 
+from .children import die_with_parent
+
 PREFIX = 'pfr'
 DEFAULT_SUBNET = '10.213.0.0/24'
 IFNAME = 'eth0'
@@ -134,13 +136,6 @@ def clean_leftovers():
     return gone
 
 
-def _die_with_parent():
-    # A test killed by a timeout must not leave nodes running in a namespace.
-    import ctypes
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL('libc.so.6', use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-
-
 class Host:
     """One namespace host: its address, commands inside it, its cable to the switch."""
 
@@ -173,8 +168,8 @@ class Host:
         and signals reach it directly. The process is killed if the caller dies.
         """
         kwargs.setdefault('start_new_session', True)
-        kwargs.setdefault('preexec_fn', _die_with_parent)
-        p = subprocess.Popen(self.command(argv), **kwargs)
+        # A test killed by a timeout must not leave nodes running in a namespace.
+        p = subprocess.Popen(die_with_parent(self.command(argv)), **kwargs)
         self.procs.append(p)
         return p
 

@@ -14,12 +14,22 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 stamp="$venv/.requirements.sha256"
 want=$(cat "$repo/requirements.txt" "$repo/requirements-test.txt" | sha256sum | cut -d' ' -f1)
+# pip's output goes to a log, shown only when it fails: this machine's pip configuration
+# warns about every missing local index folder, which buries the test output.
+pip_log="$venv/pip.log"
+pip_install() {
+  if ! "$venv/bin/python" -m pip install -q "$@" >"$pip_log" 2>&1; then
+    cat "$pip_log" >&2
+    echo "pip install $* failed (log: $pip_log)" >&2
+    return 1
+  fi
+}
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  "$venv/bin/python" -m pip install -q --upgrade pip
-  "$venv/bin/python" -m pip install -q -r "$repo/requirements.txt" -r "$repo/requirements-test.txt"
+  pip_install --upgrade pip
+  pip_install -r "$repo/requirements.txt" -r "$repo/requirements-test.txt"
   echo "$want" > "$stamp"
 fi
-"$venv/bin/python" -m pip install -q --no-deps --force-reinstall "$repo" >/dev/null
+pip_install --no-deps --force-reinstall "$repo"
 rm -rf "$repo/build" "$repo"/*.egg-info
 export PATH="$venv/bin:$PATH"
 # ros2 run finds <prefix>/lib/piezo_flapper_ros/<exe> through the ament index on this path.

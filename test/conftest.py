@@ -1,5 +1,6 @@
 """Test isolation: every test gets its own ROS_DOMAIN_ID and loopback-only discovery."""
 
+import faulthandler
 import fcntl
 import os
 
@@ -9,6 +10,10 @@ _LOCK_DIR = '/tmp/piezo_flapper_ros_domains'
 # Fast DDS maps a domain to UDP ports; 1..101 is the range that stays below the
 # ephemeral ports on Linux. 0 is left to whatever else runs on the machine.
 _DOMAINS = range(1, 102)
+# pytest.ini's per-test timeout fails a test that hangs in Python; a hang below it (a
+# deadlock in C code that holds the interpreter) would hold CI until its own limit. Past
+# this many seconds every thread's stack is written to the real stderr and the run ends.
+_HANG_S = float(os.environ.get('PFR_TEST_HANG_S', '1200'))
 
 
 def _claim_domain():
@@ -38,3 +43,29 @@ def ros_isolation(monkeypatch):
         yield domain
     finally:
         lock.close()
+
+
+@pytest.fixture(scope='session')
+def _real_stderr(request):
+    """Yield a descriptor of the real stderr, outside pytest's capture of fd 2."""
+    capman = request.config.pluginmanager.getplugin('capturemanager')
+    if capman is None:
+        fd = os.dup(2)
+    else:
+        with capman.global_and_fixture_disabled():
+            fd = os.dup(2)
+    try:
+        yield fd
+    finally:
+        os.close(fd)
+
+
+@pytest.fixture(autouse=True)
+def hang_watchdog(_real_stderr):
+    """End the run with every thread's stack if a test is stuck past _HANG_S."""
+    # faulthandler's watchdog is a C thread: it acts even when Python cannot.
+    faulthandler.dump_traceback_later(_HANG_S, exit=True, file=_real_stderr)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()

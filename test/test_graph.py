@@ -145,6 +145,49 @@ def test_start_s_holds_the_reference_and_cycle_0_starts_with_the_waveform():
     assert inner_mean(_hysteresis(col)) <= thesis.TABLE16[10.0][1]
 
 
+def test_first_reference_waits_for_its_subscribers_until_the_plant_re_sends():
+    # DDS matches each publisher-subscriber pair on its own: the runner can see three
+    # reference subscribers before the generator's publisher has matched the analyzer's,
+    # whose cycle 0 then lacks its start. With min_subscribers the generator answers no
+    # sample until enough are matched; the plant's re-send of the unanswered sample
+    # (lockstep_timeout_s) then starts the run from its first step.
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import JointState
+    from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
+                                                lockstep_subscription)
+    from piezo_flapper_ros.nodes.plant_simulator import MEASUREMENT_NAMES
+    from piezo_flapper_ros.nodes.reference_generator import ReferenceGenerator
+    client = Client()
+    gen = ReferenceGenerator(context=client.ctx, parameter_overrides=[
+        Parameter('use_sim_time', value=True), Parameter('control_rate_hz', value=RATE),
+        Parameter('min_subscribers', value=2)])
+    client.executor.add_node(gen)
+    try:
+        got = []
+        lockstep_subscription(client.node, JointState, 'reference', got.append)
+        meas = lockstep_publisher(client.node, JointState, 'measurement')
+        assert client.spin_until(lambda: gen.pub.get_subscription_count() == 1
+                                 and meas.get_subscription_count() == 1, 30.0)
+        sample = joint_state(0, MEASUREMENT_NAMES, (1e-6, 1e-6, 0.0, 0.0))
+        meas.publish(sample)
+        client.spin_until(lambda: False, 0.5)
+        assert got == []                       # one subscriber of two: nothing sent
+        late = []
+        lockstep_subscription(client.node, JointState, 'reference', late.append)
+        assert client.spin_until(lambda: gen.pub.get_subscription_count() == 2, 30.0)
+        meas.publish(sample)                   # the plant's re-send
+        lookahead = gen.params['lookahead_steps']
+        assert client.spin_until(lambda: len(got) == len(late) == lookahead + 1, 10.0)
+        # Both see the run from its first step, t = 0.
+        for msgs in (got, late):
+            assert [m.header.stamp.nanosec for m in msgs] == \
+                [k * DT_NS for k in range(lookahead + 1)]
+    finally:
+        client.executor.remove_node(gen)
+        gen.destroy_node()
+        client.close()
+
+
 def test_raw_collector_keeps_what_a_deserialising_one_does():
     # Collector(raw=True) (the real-time runners' choice) against the plain one, side by
     # side on the same run: the same messages in the same order, the same last stamp.

@@ -25,6 +25,7 @@ from sensor_msgs.msg import JointState
 import yaml
 
 from piezo_flapper_ros.bridge import protocol as P
+from piezo_flapper_ros.children import die_with_parent
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.compensator import InverseBoucWen
 from piezo_flapper_ros.core.loop import LoopController, StampedLoop
@@ -91,14 +92,8 @@ def _env():
     return env
 
 
-def _die_with_parent():
-    import ctypes
-    ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGKILL)
-
-
 def _popen(cmd, **kw):
-    return subprocess.Popen(cmd, env=_env(), start_new_session=True,
-                            preexec_fn=_die_with_parent, **kw)
+    return subprocess.Popen(die_with_parent(cmd), env=_env(), start_new_session=True, **kw)
 
 
 def _stop(proc, timeout=10.0):

@@ -7,6 +7,10 @@ arrives (a step then needs only the two hops plant → controller → plant). Ti
 from 0 in simulated time, from the run's first sample on the wall clock (the measurement's
 `run_time` tells it, so a restarted generator goes on with the same waveform). With
 `start_s` the waveform starts that late and the reference holds its start value before.
+With `min_subscribers` the first reference waits until that many subscribers are matched
+to this publisher: a subscriber that matched late (the analyzer, whose cycle 0 would
+lack its start) loses nothing, and the plant's re-send of the unanswered first step
+starts the run.
 """
 
 
@@ -57,6 +61,11 @@ SPECS = [
     Param('lookahead_steps', 2, 'Steps ahead of the plant the reference is sent, so the '
           'reference and feedforward wait at the controller (docs/performance.md)', '', '',
           min=0, max=100, read_only=True),
+    Param('min_subscribers', 0, 'Send the first reference only once this many subscribers '
+          'see `reference` (the plant re-sends a step nobody answered, so the start waits; '
+          '0: no wait)', '', 'DDS matches each publisher-subscriber pair on its own: a '
+          'subscriber the graph shows may not be matched to this publisher yet', min=0,
+          max=100),
 ]
 
 
@@ -133,6 +142,9 @@ class ReferenceGenerator(Node):
                                                   MAX_DISPLACEMENT_M, 'measurement')):
                 return
         if not self.guard.stamp(t_ns, None):
+            return
+        if self.last_sent_ns is None and \
+                self.pub.get_subscription_count() < self.params['min_subscribers']:
             return
         if self.t0_ns is None:
             self.t0_ns = run_origin_ns(msg, t_ns, self.get_parameter('use_sim_time').value)

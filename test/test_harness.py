@@ -1,0 +1,64 @@
+"""The suite's own guards: a hung test ends with its stacks instead of holding CI."""
+
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+_TESTS = '''
+import ctypes
+import time
+
+
+def test_python_hang():
+    time.sleep(60)
+
+
+def test_after_the_python_hang():
+    pass
+
+
+def test_hang_holding_the_interpreter():
+    # A deadlock in C code that keeps the GIL (PyDLL does not release it): a mutex
+    # locked twice. Signals cannot end it, so pytest-timeout's signal cannot either.
+    libc = ctypes.PyDLL(None)
+    mutex = ctypes.create_string_buffer(64)
+    libc.pthread_mutex_init(mutex, None)
+    libc.pthread_mutex_lock(mutex)
+    libc.pthread_mutex_lock(mutex)
+
+
+def test_never_reached():
+    pass
+'''
+
+
+def _suite(tmp_path, *args, hang_s):
+    shutil.copy(os.path.join(ROOT, 'test', 'conftest.py'), tmp_path / 'conftest.py')
+    shutil.copy(os.path.join(ROOT, 'pytest.ini'), tmp_path / 'pytest.ini')
+    (tmp_path / 'test_hangs.py').write_text(textwrap.dedent(_TESTS))
+    env = dict(os.environ, PFR_TEST_HANG_S=str(hang_s))
+    return subprocess.run([sys.executable, '-m', 'pytest', '-q', '-p', 'no:cacheprovider',
+                           '-o', 'timeout=2', '--rootdir', str(tmp_path),
+                           str(tmp_path / 'test_hangs.py'), *args],
+                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_a_python_level_hang_fails_that_test_and_the_run_goes_on(tmp_path):
+    r = _suite(tmp_path, '-k', 'python_hang', hang_s=60)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert '1 failed, 1 passed' in r.stdout, r.stdout
+    assert 'Timeout' in r.stdout + r.stderr
+
+
+def test_a_hang_below_python_ends_the_run_with_every_threads_stack(tmp_path):
+    r = _suite(tmp_path, '-k', 'interpreter or never', hang_s=4)
+    assert r.returncode != 0
+    # The watchdog's dump goes to the real stderr, past pytest's capture, and names the
+    # stuck test's line; the test after it never ran.
+    assert 'Timeout (0:00:04)!' in r.stderr, r.stderr
+    assert 'test_hang_holding_the_interpreter' in r.stderr
+    assert 'passed' not in r.stdout
