@@ -39,5 +39,6 @@
     control_rate_hz: 0.0
     # Send the first reference only once this many subscribers see `reference` (the
     # plant re-sends a step nobody answered, so the start waits) []; 0: no wait.
-    # The graph runner (piezo_flapper_ros.graph) sets 3: compensator, controller, analyzer
+    # The graph runner (piezo_flapper_ros.graph) sets 3 in lockstep (compensator,
+    # controller, analyzer), plus its listeners on `reference`
     min_subscribers: 0

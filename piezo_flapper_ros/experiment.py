@@ -54,7 +54,9 @@ def prepare(sc):
     else:
         # Not periodic: one "cycle" spans the run, so the online analyzer stays quiet.
         analyzer.setdefault('period_s', float(ref.duration) * 2.0)
-    params = graph_parameters(nodes, sc.control_rate_hz, sc.time_mode, listeners=1)
+    # The recorder (below) is the one listener, on `reference` too.
+    params = graph_parameters(nodes, sc.control_rate_hz, sc.time_mode, listeners=1,
+                              reference_listeners=1)
     # The offline analysis's settings (docs/bags.md): the same as the online analyzer's.
     analysis = {'kind': ref.kind, 'scenario_analysis': sc.analysis['kind'],
                 'period_s': analyzer['period_s'],

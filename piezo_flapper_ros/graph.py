@@ -51,12 +51,15 @@ def _node_class(name):
     raise ValueError(f'unknown node {name!r}')
 
 
-def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1):
+def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1,
+                     reference_listeners=0):
     """Complete per-node parameter dicts: shared rate, sim time, a held plant.
 
     `listeners` counts the subscribers to `measurement` outside the five nodes (the
     runner's recorder): the plant starts only once its publisher has matched them all,
-    so nobody misses the first samples.
+    so nobody misses the first samples. `reference_listeners` counts those of them that
+    subscribe to `reference` too (a bag recorder of the default topics): in lockstep the
+    generator's first reference waits for them and the three nodes.
     """
     out = {name: dict(node_params.get(name, {})) for name in NODES}
     lockstep = time_mode == 'lockstep'
@@ -74,9 +77,12 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1):
     # + the listeners.
     adaptive = bool(out['bouc_wen_compensator'].get('adaptive', False))
     out['plant_simulator'].setdefault('min_subscribers', 3 + adaptive + listeners)
-    # bouc_wen_compensator, pi_controller, hysteresis_analyzer: the first reference
-    # waits for all three (the runner's view of the graph is not theirs).
-    out['reference_generator'].setdefault('min_subscribers', 3)
+    # bouc_wen_compensator, pi_controller, hysteresis_analyzer (+ the listeners): the
+    # first reference waits for all of them (the runner's view of the graph is not the
+    # generator's). Lockstep only: there the plant re-sends the unanswered first sample;
+    # in real time a withheld reference would only turn into late commands.
+    if lockstep:
+        out['reference_generator'].setdefault('min_subscribers', 3 + reference_listeners)
     return out
 
 

@@ -13,21 +13,30 @@ _DOMAINS = range(1, 102)
 # pytest.ini's per-test timeout fails a test that hangs in Python; a hang below it (a
 # deadlock in C code that holds the interpreter) would hold CI until its own limit. Past
 # this many seconds every thread's stack is written to the real stderr and the run ends.
-_HANG_S = float(os.environ.get('PFR_TEST_HANG_S', '1200'))
+_HANG_S = float(os.environ.get('PFR_TEST_HANG_S', '450'))
+
+
+# Where the next test's search for a free domain starts. Each test moves it past the
+# domain it took: consecutive tests never share a domain, so whatever a test's processes
+# still send while they exit, and whatever shared-memory ports they leave, belongs to a
+# domain no test uses again for about a hundred tests.
+_next = [os.getpid() % len(_DOMAINS)]
 
 
 def _claim_domain():
     """Hold an flock on one domain id so concurrent pytest runs never share one."""
     os.makedirs(_LOCK_DIR, exist_ok=True)
-    start = os.getpid() % len(_DOMAINS)
+    start = _next[0]
     for i in range(len(_DOMAINS)):
-        domain = _DOMAINS[(start + i) % len(_DOMAINS)]
+        index = (start + i) % len(_DOMAINS)
+        domain = _DOMAINS[index]
         f = open(os.path.join(_LOCK_DIR, f'{domain}.lock'), 'w')
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             f.close()
             continue
+        _next[0] = (index + 1) % len(_DOMAINS)
         return domain, f
     raise RuntimeError('no free ROS_DOMAIN_ID in 1..101')
 
@@ -45,26 +54,29 @@ def ros_isolation(monkeypatch):
         lock.close()
 
 
-@pytest.fixture(scope='session')
-def _real_stderr(request):
-    """Yield a descriptor of the real stderr, outside pytest's capture of fd 2."""
-    capman = request.config.pluginmanager.getplugin('capturemanager')
-    if capman is None:
-        fd = os.dup(2)
-    else:
-        with capman.global_and_fixture_disabled():
-            fd = os.dup(2)
-    try:
-        yield fd
-    finally:
-        os.close(fd)
+_stderr_fd = []
 
 
-@pytest.fixture(autouse=True)
-def hang_watchdog(_real_stderr):
-    """End the run with every thread's stack if a test is stuck past _HANG_S."""
+def _real_stderr(config):
+    """Return a descriptor of the real stderr, outside pytest's capture of fd 2."""
+    if not _stderr_fd:
+        capman = config.pluginmanager.getplugin('capturemanager')
+        if capman is None:
+            _stderr_fd.append(os.dup(2))
+        else:
+            with capman.global_and_fixture_disabled():
+                _stderr_fd.append(os.dup(2))
+    return _stderr_fd[0]
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """End the run with every thread's stack if a test is stuck past _HANG_S.
+
+    Around the whole item, module fixtures it sets up or tears down included.
+    """
     # faulthandler's watchdog is a C thread: it acts even when Python cannot.
-    faulthandler.dump_traceback_later(_HANG_S, exit=True, file=_real_stderr)
+    faulthandler.dump_traceback_later(_HANG_S, exit=True, file=_real_stderr(item.config))
     try:
         yield
     finally:

@@ -54,7 +54,9 @@ def record_run(path, frequency, cycles, storage='mcap'):
     params = graph_parameters({'reference_generator': {'frequency_hz': frequency,
                                                        'cycles': cycles},
                                'plant_simulator': {'duration_s': cycles / frequency},
-                               'hysteresis_analyzer': {'period_s': 1.0 / frequency}}, RATE)
+                               'hysteresis_analyzer': {'period_s': 1.0 / frequency}}, RATE,
+                              # This test's live subscriptions and the recorder.
+                              listeners=2, reference_listeners=2)
     end_ns = int(round(cycles / frequency * RATE)) * DT_NS
     client = Client()
     graph = Graph(params)

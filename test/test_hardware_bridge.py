@@ -9,6 +9,7 @@ pi_controller.REALTIME_GAINS[500], every loop process under SCHED_FIFO as a real
 host would run it (root here and on CI; refused otherwise, then under time sharing).
 """
 
+import contextlib
 import math
 import os
 import select
@@ -293,12 +294,14 @@ def _run_scenario(tmp_path, plant):
         if record is not None:
             client.spin_until(lambda: len(record.messages['applied_drive']) >= steps, 10.0)
     finally:
-        graph.stop()
-        if bridge is not None:
-            bridge.stop()
-        if target is not None:
-            target.stop()
-        client.close()
+        # Every step runs even if one before it failed (as Loop.close).
+        with contextlib.ExitStack() as stack:
+            stack.callback(client.close)
+            if target is not None:
+                stack.callback(target.stop)
+            if bridge is not None:
+                stack.callback(bridge.stop)
+            stack.callback(graph.stop)
     if target is not None:
         ticks = np.array(target.stats()['ticks'], dtype=float).reshape(-1, 5)
         # Tick j + 1 applies its AO over interval j, the command of sample `answers`.
@@ -746,14 +749,17 @@ class Loop:
             f'{what} within {timeout} s; last diagnostics {self.diag.last}'
 
     def close(self):
-        if self.bag is not None:
-            self.bag.close()
-            self.bag = None
-        if self.graph is not None:
-            self.graph.stop()
-        self.bridge.stop()
-        self.target.stop()
-        self.client.close()
+        # Every step runs even if one before it failed or timed out: a SCHED_FIFO process
+        # left running would slow every later real-time test (ExitStack: last in, first run).
+        with contextlib.ExitStack() as stack:
+            stack.callback(self.client.close)
+            stack.callback(self.target.stop)
+            stack.callback(self.bridge.stop)
+            if self.graph is not None:
+                stack.callback(self.graph.stop)
+            if self.bag is not None:
+                bag, self.bag = self.bag, None
+                stack.callback(bag.close)
 
 
 def _measurements_from_bag(path):

@@ -6,11 +6,25 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 _TESTS = '''
 import ctypes
 import time
+
+import pytest
+
+
+def _deadlock():
+    # A deadlock in C code that keeps the GIL (PyDLL does not release it): a mutex
+    # locked twice. Signals cannot end it, so pytest-timeout's signal cannot either.
+    libc = ctypes.PyDLL(None)
+    mutex = ctypes.create_string_buffer(64)
+    libc.pthread_mutex_init(mutex, None)
+    libc.pthread_mutex_lock(mutex)
+    libc.pthread_mutex_lock(mutex)
 
 
 def test_python_hang():
@@ -22,13 +36,16 @@ def test_after_the_python_hang():
 
 
 def test_hang_holding_the_interpreter():
-    # A deadlock in C code that keeps the GIL (PyDLL does not release it): a mutex
-    # locked twice. Signals cannot end it, so pytest-timeout's signal cannot either.
-    libc = ctypes.PyDLL(None)
-    mutex = ctypes.create_string_buffer(64)
-    libc.pthread_mutex_init(mutex, None)
-    libc.pthread_mutex_lock(mutex)
-    libc.pthread_mutex_lock(mutex)
+    _deadlock()
+
+
+@pytest.fixture(scope='module')
+def stuck_setup():
+    _deadlock()
+
+
+def test_hang_in_a_module_fixture(stuck_setup):
+    pass
 
 
 def test_never_reached():
@@ -54,11 +71,12 @@ def test_a_python_level_hang_fails_that_test_and_the_run_goes_on(tmp_path):
     assert 'Timeout' in r.stdout + r.stderr
 
 
-def test_a_hang_below_python_ends_the_run_with_every_threads_stack(tmp_path):
-    r = _suite(tmp_path, '-k', 'interpreter or never', hang_s=4)
+@pytest.mark.parametrize('where', ['interpreter', 'module_fixture'])
+def test_a_hang_below_python_ends_the_run_with_every_threads_stack(tmp_path, where):
+    r = _suite(tmp_path, '-k', f'{where} or never', hang_s=4)
     assert r.returncode != 0
     # The watchdog's dump goes to the real stderr, past pytest's capture, and names the
-    # stuck test's line; the test after it never ran.
+    # stuck code; the test after it never ran.
     assert 'Timeout (0:00:04)!' in r.stderr, r.stderr
-    assert 'test_hang_holding_the_interpreter' in r.stderr
+    assert '_deadlock' in r.stderr and ('stuck_setup' in r.stderr) == (where != 'interpreter')
     assert 'passed' not in r.stdout

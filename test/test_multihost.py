@@ -59,8 +59,9 @@ def _params(cycles, plant=None):
         'plant_simulator': {'duration_s': cycles / F, **(plant or {})},
         'hysteresis_analyzer': {'period_s': 1.0 / F},
     }
-    # Two listeners on host A: the runner's Collector and its bag recorder.
-    return graph_parameters(node_params, RATE, listeners=2)
+    # Two listeners on host A: the runner's Collector and its bag recorder (which records
+    # `reference` too).
+    return graph_parameters(node_params, RATE, listeners=2, reference_listeners=1)
 
 
 class _Run:

@@ -62,10 +62,10 @@ SPECS = [
           'reference and feedforward wait at the controller (docs/performance.md)', '', '',
           min=0, max=100, read_only=True),
     Param('min_subscribers', 0, 'Send the first reference only once this many subscribers '
-          'see `reference` (the plant re-sends a step nobody answered, so the start waits; '
-          '0: no wait)', '', 'DDS matches each publisher-subscriber pair on its own: a '
-          'subscriber the graph shows may not be matched to this publisher yet', min=0,
-          max=100),
+          'see `reference` (lockstep: the plant re-sends a step nobody answered, so the '
+          'start waits; in real time the commands would be late instead; 0: no wait)', '',
+          'DDS matches each publisher-subscriber pair on its own: a subscriber the graph '
+          'shows may not be matched to this publisher yet', min=0, max=100),
 ]
 
 
