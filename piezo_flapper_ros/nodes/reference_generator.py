@@ -105,6 +105,7 @@ class ReferenceGenerator(Node):
         self.last_sent_ns = None
         self.last_meas_ns = None
         self.sent = {}          # stamp ns -> message, the last two, for re-sending
+        self.waiting_logged = False
         self.guard = InputGuard(self)
         self.pub = lockstep_publisher(self, JointState, 'reference')
         lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
@@ -143,9 +144,14 @@ class ReferenceGenerator(Node):
                 return
         if not self.guard.stamp(t_ns, None):
             return
-        if self.last_sent_ns is None and \
-                self.pub.get_subscription_count() < self.params['min_subscribers']:
-            return
+        if self.last_sent_ns is None:
+            matched, wanted = self.pub.get_subscription_count(), self.params['min_subscribers']
+            if matched < wanted:
+                if not self.waiting_logged:
+                    self.get_logger().info(f'first reference held: {matched} of '
+                                           f'{wanted} subscribers matched (min_subscribers)')
+                    self.waiting_logged = True
+                return
         if self.t0_ns is None:
             self.t0_ns = run_origin_ns(msg, t_ns, self.get_parameter('use_sim_time').value)
         if t_ns < self.t0_ns:
