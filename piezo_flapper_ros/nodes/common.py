@@ -271,17 +271,16 @@ def run_node(node_cls, args=None):
     SIGINT and SIGTERM end the spin through nodes/shutdown.py, not rclpy's handlers,
     whose shutdown from another thread could raise or be lost mid-wait.
     """
+    import os
     import sys
     import rclpy
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
-    from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
     from .params_file import Check, ParamsFileError
     from .shutdown import ShutdownSignals
     label = node_cls.__module__.rsplit('.', 1)[-1]
     if label == '__main__':     # python -m piezo_flapper_ros.nodes.<node>
-        import os
         label = os.path.splitext(os.path.basename(sys.argv[0]))[0]
     signals = ShutdownSignals()
     try:
@@ -293,7 +292,8 @@ def run_node(node_cls, args=None):
     except Exception as e:   # noqa: BLE001 - rcl refused the arguments: one line too
         print(f'{label}: {str(e).splitlines()[0]}', file=sys.stderr)
         sys.exit(2)
-    node = half = None
+    node = None
+    spinning = False
     try:
         with check.constructing():
             node = node_cls()
@@ -301,6 +301,7 @@ def run_node(node_cls, args=None):
         signals.attach(node)
         executor = make_executor()
         executor.add_node(node)
+        spinning = True
         signals.spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -308,14 +309,18 @@ def run_node(node_cls, args=None):
         # A bad parameter file or --ros-args value: one line, no traceback.
         text = str(e) if isinstance(e, ParamsFileError) else f'{node_cls.__name__}: {e}'
         print(' '.join(text.split()), file=sys.stderr)
-        if node is None:
-            half = check.node       # half built: destroyed in order below, not at exit
+        if not spinning:
+            # Refused before it ever ran: leave now, status 2 for certain. rclpy's
+            # teardown of a node (or half a node) built a moment earlier crashed the
+            # process with SIGSEGV inside Node.destroy_node in 1 of 300 refused starts
+            # on a loaded host (measured; once in CI, status -11 instead of 2). Nothing
+            # ran, so nothing is lost; peers drop the participant at its lease's end.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)
         sys.exit(2)
     finally:
         if node is not None:
             node.destroy_node()
-        elif half is not None:
-            # rclpy's own teardown: the subclass's may need what was never built.
-            Node.destroy_node(half)
         rclpy.try_shutdown()
         signals.close()

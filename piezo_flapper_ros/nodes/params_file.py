@@ -332,9 +332,8 @@ class Check:
         check = self
 
         def checked_init(pset, node, specs, *args, **kwargs):
-            # A refused file ends construction half way: run_node destroys this node
-            # before shutting rclpy down (left to the garbage collector after shutdown,
-            # a half-built node's handles crashed the process at exit, once in CI).
+            # A refused file ends construction half way: run_node then leaves without
+            # rclpy's teardown (tearing a half-built node down crashed the process).
             check.node = node
             check.check_specs(node.get_fully_qualified_name(), list(specs))
             original(pset, node, specs, *args, **kwargs)
