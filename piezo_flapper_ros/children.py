@@ -13,7 +13,6 @@ so the pid is the command's and signals reach it directly.
 
 import os
 import shutil
-import signal
 import sys
 
 # Used where util-linux's setpriv is missing: a fresh interpreter (no threads) sets the
@@ -43,5 +42,5 @@ def die_with_parent(argv, setpriv=None):
     if setpriv is None:
         setpriv = shutil.which('setpriv') or ''
     if setpriv:
-        return [setpriv, '--pdeathsig', signal.Signals.SIGKILL.name[3:], '--', *argv]
+        return [setpriv, '--pdeathsig', 'KILL', '--', *argv]
     return [sys.executable, '-c', _PRELUDE, str(os.getpid()), *argv]

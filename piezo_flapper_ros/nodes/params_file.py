@@ -298,7 +298,6 @@ class Check:
     def __init__(self, argv):
         self.files = [(path, load(path)) for path in ros_args_files(argv)]
         self.specs = {}
-        self.node = None    # the node being constructed, once its parameters come
 
     def entries(self, fq_name):
         """Every Entry of every section that applies to fq_name, in file order."""
@@ -334,7 +333,6 @@ class Check:
         def checked_init(pset, node, specs, *args, **kwargs):
             # A refused file ends construction half way: run_node then leaves without
             # rclpy's teardown (tearing a half-built node down crashed the process).
-            check.node = node
             check.check_specs(node.get_fully_qualified_name(), list(specs))
             original(pset, node, specs, *args, **kwargs)
 
