@@ -62,19 +62,9 @@ def _default(specs, name):
     return next(p.default for p in specs if p.name == name)
 
 
-# The nodes' defaults the core replay of a run follows (_core_timed).
+# The nodes' defaults the core replay of a run follows (_core_loop).
 JOIN_RAMP_S = _default(pi_controller.SPECS, 'join_ramp_s')
 LOOKAHEAD = _default(reference_generator.SPECS, 'lookahead_steps')
-# A command in force this old (ns) may follow a sample pi_controller skipped (its
-# max_sample_age_s, 5 periods short of it for the ticks' own lags; see _stale).
-STALE_NS = int(round(_default(pi_controller.SPECS, 'max_sample_age_s') * 1e9)) - 5 * DT_NS
-# The model of a run whose settle period met a stall takes over this long before the
-# sine (_exact_spans); a stall closer to the sine's start resyncs in the sine.
-SETTLE_MARGIN_N = int(round(0.1 * RATE))
-# Resync at least two join ramps and 10 periods after a stall: a controller that met a
-# stall in its ramp may join again once the stack follows (measured: 21 samples after
-# the stall), and its new ramp then runs its full length.
-RAMP_N = int(round(2 * JOIN_RAMP_S * RATE)) + 10
 # The plant model's internal rate, plant_simulator's and the emulator's alike: its
 # integration is on the loop's critical path (test_realtime.py: the figure moves by
 # 1e-4 points from 100 kHz).
@@ -219,13 +209,13 @@ def _scenario_params():
 
 
 def _applied_timing(msgs, t0_ns, steps):
-    """(volts, answered, published, clock) per interval / sample from plant_simulator's
+    """(volts, answered, published) per interval / sample from plant_simulator's
     `applied_drive` messages of the run from t0_ns.
 
     volts[j]: the stack's command over interval j (V); answered[j]: the sample whose
     drive it is (-1: none, the safe voltage or the 0 V before the first drive);
-    published[i]: sample i was published (a late tick skips some); clock[i]: the
-    wall time of sample i from the first (ns): the grid, as the stamps.
+    published[i]: sample i was published (a late tick skips some; the last sample,
+    which has no interval, is taken from the measurements).
     """
     volts = np.full(steps, np.nan)
     answered = np.full(steps, -2)
@@ -239,17 +229,44 @@ def _applied_timing(msgs, t0_ns, steps):
         answered[j] = -1 if math.isnan(age) else j - int(round(age / DT))
         published[j] = m.position[1] == 1.0
     assert (answered > -2).all(), 'intervals without a record'
-    return volts, answered, published, np.arange(steps + 1, dtype=np.int64) * DT_NS
+    return volts, answered, published
+
+
+def _drives_by_sample(msgs, t0_ns, n):
+    """The drive pi_controller sent for each sample (V; nan: it sent none, it skipped it).
+
+    A re-sent drive (the plant re-sent a stalled step) repeats its stamp and its value.
+    """
+    drives = np.full(n, np.nan)
+    for m in msgs:
+        i, rem = divmod(stamp_to_ns(m.header.stamp) - t0_ns, DT_NS)
+        assert rem == 0 and 0 <= i < n, 'a drive off the samples\' grid'
+        assert math.isnan(drives[i]) or drives[i] == m.effort[0], 'one sample, two drives'
+        drives[i] = m.effort[0]
+    return drives
+
+
+def _settled(client, collector, topic, quiet_s=2.0, deadline_s=60.0):
+    """Spin until `topic` has had no new message for quiet_s (the run is over: none is
+    in flight once the last sample's drive is in), at most deadline_s."""
+    seen = [-1, time.monotonic()]
+
+    def quiet():
+        n = len(collector.messages[topic])
+        if n != seen[0]:
+            seen[:] = [n, time.monotonic()]
+        return time.monotonic() - seen[1] >= quiet_s
+    client.spin_until(quiet, deadline_s)
 
 
 def _run_scenario(tmp_path, plant):
-    """Run the point once on `plant`; return (analysis, diagnostics, timing).
+    """Run the point once on `plant`; return (analysis, diagnostics, timing, drives).
 
-    The test process listens to `analysis` and `diagnostics` only (and keeps the
-    simulator's `applied_drive` serialised): every deserialising subscriber costs CPU the
-    loop needs on two cores. timing: (volts, answered, published, clock) as
-    _applied_timing, from the emulator's per-tick record on the bridge (clock: its ticks'
-    wall times, which lag the grid by the ticks it overran).
+    The test process deserialises `analysis` and `diagnostics` only and keeps
+    `applied_drive`, `drive` and `measurement` serialised: every deserialising subscriber
+    costs CPU the loop needs on two cores. timing: (volts, answered, published) as
+    _applied_timing, from the emulator's per-tick record on the bridge. drives: what the
+    controller sent for each sample (_drives_by_sample).
     """
     client = Client()
     target = bridge = None
@@ -276,23 +293,26 @@ def _run_scenario(tmp_path, plant):
         diag = Diagnostics(client, f'/{plant}')
         # Kept serialised until read: deserialising 500 messages a second here would
         # take CPU the loop needs.
-        record = (Collector(client, '', ('applied_drive',), raw=True)
-                  if plant == 'plant_simulator' else None)
+        topics = ('drive', 'measurement') + (
+            ('applied_drive',) if plant == 'plant_simulator' else ())
+        record = Collector(client, '', topics, raw=True)
         client.wait_for_graph(graph, 60.0)
         assert client.spin_until(
             lambda: (plant, '/') in client.node.get_node_names_and_namespaces(), 60.0)
-        if record is not None:
-            assert client.spin_until(record.matched, 30.0)
+        # Every message of the run from its first on: the replay needs all of them.
+        assert client.spin_until(record.matched, 60.0), 'recording never matched'
         ok = client.set_parameters(f'/{plant}', {'running': True})
         assert ok[0][0], ok
-        done = client.spin_until(lambda: diag.count('steps') >= steps, CYCLES / F + 90.0)
+        done = client.spin_until(lambda: diag.count('steps') >= steps, CYCLES / F + 120.0)
         assert done, f'{plant}: run did not finish; last diagnostics {diag.last}'
-        # The analyzer publishes a cycle once it is complete (not one a fault made
-        # unusable): what has come 3 s after the end is what there is.
-        client.spin_until(lambda: len(collector.messages['analysis']) >= CYCLES - 1, 3.0)
-        client.spin_until(lambda: False, 0.5)      # the last cycle and diagnostics
-        if record is not None:
-            client.spin_until(lambda: len(record.messages['applied_drive']) >= steps, 10.0)
+        # No timing is judged here: the analyzer's last cycle and the last drives are
+        # waited for until their topics go quiet (a loaded host only makes that later).
+        _settled(client, collector, 'analysis')
+        _settled(client, record, 'drive')
+        if plant == 'plant_simulator':
+            assert client.spin_until(
+                lambda: len(record.messages['applied_drive']) >= steps, 60.0), \
+                'the applied_drive record is incomplete'
     finally:
         # Every step runs even if one before it failed (as Loop.close).
         with contextlib.ExitStack() as stack:
@@ -302,21 +322,32 @@ def _run_scenario(tmp_path, plant):
             if bridge is not None:
                 stack.callback(bridge.stop)
             stack.callback(graph.stop)
+    meas = record.messages['measurement']
     if target is not None:
         ticks = np.array(target.stats()['ticks'], dtype=float).reshape(-1, 5)
         # Tick j + 1 applies its AO over interval j, the command of sample `answers`.
         rec = ticks[1:steps + 1]
         assert rec.shape[0] == steps, 'the emulator recorded fewer ticks than the run had'
         answered = np.where(rec[:, 3] == P.NO_SEQ, -1, rec[:, 3] - ticks[0, 0]).astype(int)
-        clock = (ticks[:steps + 1, 1] - ticks[0, 1]).astype(np.int64)
-        timing = (rec[:, 4] * thesis.AMP_GAIN, answered, np.ones(steps + 1, dtype=bool),
-                  clock)
+        timing = (rec[:, 4] * thesis.AMP_GAIN, answered, np.ones(steps + 1, dtype=bool))
+        # The bridge publishes every sample of its one stream (its counts, checked): the
+        # first measurement is sample 0.
+        t0_ns = stamp_to_ns(meas[0].header.stamp)
     else:
-        timing = _applied_timing(record.messages['applied_drive'],
-                                 diag.statuses[0]['_stamp_ns'], steps)
+        t0_ns = diag.statuses[0]['_stamp_ns']
+        timing = _applied_timing(record.messages['applied_drive'], t0_ns, steps)
+    # The samples published are the samples the controller was sent.
+    got = np.zeros(steps + 1, dtype=bool)
+    for m in meas:
+        i, rem = divmod(stamp_to_ns(m.header.stamp) - t0_ns, DT_NS)
+        assert rem == 0 and 0 <= i <= steps, 'a measurement off the grid'
+        got[i] = True
+    timing[2][steps] = got[steps]
+    assert (got == timing[2]).all(), 'measurements published and the record disagree'
+    drives = _drives_by_sample(record.messages['drive'], t0_ns, steps + 1)
     # Kept with the test's files: a failure can be replayed offline (_explained).
-    np.savez(tmp_path / f'{plant}_timing.npz', *timing)
-    return collector.messages['analysis'], diag, timing
+    np.savez(tmp_path / f'{plant}_timing.npz', *timing, drives)
+    return collector.messages['analysis'], diag, timing, drives
 
 
 def _stamps(msgs):
@@ -342,36 +373,18 @@ def _figure(t, x, y, published):
         t[published] - START_S, x[published], y[published], 1.0 / F, ref=x[published])}
 
 
-def _replay(volts, published):
-    """The physics of what was applied: the recorded commands fed to the core Plant."""
-    n = published.size
-    t, x = _reference_samples(n)
-    plant = _plant()
-    y = np.empty(n)
-    y[0] = plant.output.laser
-    for j in range(n - 1):
-        y[j + 1] = plant.step(volts[j], DT).laser
-    return _figure(t, x, y, published), y
+def _core_loop(taken, published, volts=None):
+    """The core loop stepped as the graph's nodes step; return (figures, drives, laser).
 
-
-def _core_timed(answered, volts, published, segments=None):
-    """The core loop under a run's recorded timing; return (figures, drives, laser).
-
-    The nodes' rules, each from the same core class: the reference generator sends
-    every sample's reference and LOOKAHEAD after it, so the compensator steps on those
-    stamps in order; the controller (StampedLoop, as pi_controller: joining at the first
-    sample along the join ramp) steps on the published samples, dt from the stamps.
-    ``segments``: [(resync, first, end)] as _exact_spans (None: the whole run, from the
-    first sample). Over an interval j in a segment's [first, end) the plant has the
-    model's drive for sample answered[j]; elsewhere the recorded command (the physics of
-    what happened, whatever the controller skipped then). At a resync (sample q, the
-    drive recorded for q) the model's controller takes over as one whose last step was
-    q - 1 and whose output for q is that drive (bumpless: its integral is then what the
-    real one's is, for an unsaturated PI); the real controller must have answered q - 1
-    too and be past its join ramp.
+    The nodes' rules, each from the same core class: the reference generator answers
+    every published sample with its reference and LOOKAHEAD after it, so the compensator
+    steps on those stamps in order; the controller (StampedLoop, as pi_controller: joining
+    at its first sample along the join ramp, dt from the stamps) steps on the samples in
+    ``taken``. ``volts`` (V per interval): the commands the run's stack had, the physics
+    of what happened (the safe voltage, late drives, whatever the controller skipped);
+    None: the ideal loop, each sample's drive in force over the interval after it.
     """
-    n = published.size
-    segments = [(None, 0, n - 1)] if segments is None else segments
+    n = taken.size
     t, x = _reference_samples(n)
     plant = _plant()
     p = plant.params
@@ -382,14 +395,6 @@ def _core_timed(answered, volts, published, segments=None):
     ff = np.full(n, np.nan)
     u = np.full(n, np.nan)
     y = np.empty(n)
-    model = np.zeros(n - 1, dtype=bool)
-    takeover = {}
-    for resync, first, end in segments:
-        model[first:end] = True
-        if resync is not None:
-            takeover[resync[0]] = resync[1]
-    # The model's controller runs from the first sample, or from the first span's resync.
-    start = segments[0][0][0] if segments and segments[0][0] is not None else 0
     sent = -1
     out = plant.output
     for i in range(n):
@@ -397,89 +402,13 @@ def _core_timed(answered, volts, published, segments=None):
             for r in range(max(i, sent + 1), min(i + LOOKAHEAD, n - 1) + 1):
                 ff[r] = comp.step(x[r])
             sent = max(sent, i + LOOKAHEAD)
-            if i in takeover:
-                stepper.last_ns = (i - 1) * DT_NS
-                loop.start_from(takeover[i])
-            if i >= start:
-                u[i] = stepper.step(i * DT_NS, out.strain_gauge, out.v_piezo,
-                                    ref_displacement=x[i], feedforward=ff[i])
+        if taken[i]:
+            u[i] = stepper.step(i * DT_NS, out.strain_gauge, out.v_piezo,
+                                ref_displacement=x[i], feedforward=ff[i])
         y[i] = out.laser
         if i < n - 1:
-            # Before the first drive (answered -1) the stack has the recorded 0 V.
-            a = answered[i]
-            out = plant.step(u[a] if model[i] and a >= 0 else volts[i], DT)
+            out = plant.step(u[i] if volts is None else volts[i], DT)
     return _figure(t, x, y, published), u, y
-
-
-def _stale(answered, clock):
-    """Intervals whose command may follow a sample the controller skipped, or none at all.
-
-    pi_controller skips a sample published more than max_sample_age_s before it
-    arrives; no drive answering it or a later one is at the plant then, so the command
-    in force, judged at the interval's end, has grown that old first (on the wall clock:
-    the emulator's ticks lag the grid by those it overran). And -1 after the first
-    drive: the safe voltage (a fault).
-    """
-    j = np.arange(answered.size)
-    first = int(np.argmax(answered >= 0))
-    # Before the first drive answered is -1: no drive since the first sample.
-    age = clock[j + 1] - clock[np.maximum(answered, 0)]
-    return (age >= STALE_NS) | ((answered < 0) & (j > first))
-
-
-def _resync_at(j, answered, stale, has):
-    """(resync, first) at the first sample q from interval j on whose drive and q - 1's
-    were both in force, judged not stale; None when there is none."""
-    steps = answered.size
-    while j < steps and (stale[j] or answered[j] < 0 or int(answered[j]) - 1 not in has):
-        j += 1
-    if j >= steps:
-        return None
-    q = int(answered[j])
-    return (q, None), has[q]
-
-
-def _exact_spans(answered, published, volts, clock, after_stalls=True):
-    """[(resync, first interval, end)] of the spans the core model must reproduce.
-
-    The first from the first sample when the settle period had no stale interval.
-    Otherwise (a cold graph's first round trips, 50-276 ms measured, fall there) from a
-    resync in the settle period's last SETTLE_MARGIN_N samples, at least RAMP_N after
-    the stall. Each ends at the next stale interval; with ``after_stalls`` the next span
-    resyncs after it (the controller does not ramp in the sine: it joins only once).
-    resync: (sample q, its recorded drive).
-    """
-    stale = _stale(answered, clock)
-    steps = answered.size
-    has = {}
-    for k, a in enumerate(answered):
-        if a >= 0:
-            has.setdefault(int(a), k)
-    settle = np.flatnonzero(stale[:START_N - SETTLE_MARGIN_N])
-    if not settle.size:
-        # The model and the graph agree from the first sample on.
-        at = (None, 0)
-    else:
-        # A controller that met a stall in its join ramp may have joined again later
-        # (the stack did not follow its drives: measured, a ramp still running 120
-        # samples after the last stall): the model takes over late in the settle.
-        at = _resync_at(max(int(settle[-1]) + 1 + RAMP_N, START_N - SETTLE_MARGIN_N),
-                        answered, stale, has)
-    spans = []
-    while at is not None:
-        resync, first = at
-        if resync is not None:
-            resync = (resync[0], float(volts[has[resync[0]]]))
-        later = np.flatnonzero(stale[first:])
-        end = first + int(later[0]) if later.size else steps
-        spans.append((resync, first, end))
-        if end >= steps or not after_stalls:
-            break
-        calm = np.flatnonzero(~stale[end:])
-        if not calm.size:
-            break
-        at = _resync_at(end + int(calm[0]), answered, stale, has)
-    return spans
 
 
 def _check_plant_counts(d, steps, timing):
@@ -494,7 +423,7 @@ def _check_plant_counts(d, steps, timing):
     # Its interval record agrees with the counts: a skipped sample per missed tick, and
     # a published sample's command in time exactly when its own drive was in force over
     # the interval after it.
-    volts, answered, published, _ = timing
+    volts, answered, published = timing
     pub = published[:-1]
     on_time = pub & (answered == np.arange(steps))
     assert int((~published).sum()) == c['missed_ticks']
@@ -514,7 +443,7 @@ def _check_bridge_counts(d, steps, timing):
     assert c['steps'] == steps and c['samples'] == steps + 1
     # ...every sample but the stream's first judged once, as the emulator judged it
     # (in time: the command in force over the interval after a sample is its own).
-    _, answered, _, _ = timing
+    _, answered, _ = timing
     assert c['in_time_commands'] + c['late_commands'] == c['samples'] - 1
     assert c['in_time_commands'] == int((answered == np.arange(steps)).sum())
     return c
@@ -530,127 +459,100 @@ def _timing(d):
     return out
 
 
-def _explained(name, analysis, timing, steps, estop=False, resync_after=True):
-    """Check one run against the core: return (figures, model figures, span, report).
+def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False):
+    """Check one run against the core, exactly and whatever its timing; return figures.
 
-    Exact, timing-independent: the analyzer's figures are the physics of the commands
-    the stack got (transport adds nothing: module volts and back round at 1e-16
-    relative, stamps on the grid pair with the reference). Exact over the span: the
-    core loop under the run's recorded timing gives, interval by interval, the very
-    drive the graph's controller sent, and so the figures.
+    1. The analyzer's figures are the physics of the commands the stack got (transport
+       adds nothing: module volts and back round at 1e-16 relative, stamps on the grid
+       pair with the reference).
+    2. The core loop stepped on the samples the run's controller answered, with the
+       stack getting what it got, sends the very drive the controller sent for each:
+       the graph's controller is the core's, under the run's own timing, skipped samples,
+       joins, re-joins, faults and all.
+    3. The command in force over each interval is the drive of the sample it answers,
+       unless the bridge's safety gate acted (``gate_acted``: a timeout's safe voltage,
+       an e-stop, a slew limit; counted on its diagnostics). An ``estop`` is explained
+       by the physics: the replayed laser left the window.
     """
-    volts, answered, published, clock = timing
+    volts, answered, published = timing
+    taken = np.isfinite(drives)
     # By the cycle each message names (a cycle whose boundary samples a late tick
     # skipped is dropped, by the analyzer and by analyze_cycles alike).
     h = {int(m.position[0]): m.position[1] for m in analysis}
-    replay, y = _replay(volts, published)
+    replay, u, y = _core_loop(taken, published, volts)
     # Cycles the analyzer closed before the end of the record (it may close the last
     # one without its last sample).
     good = sorted(i for i in h if START_N + (i + 1) * PERIOD_N < steps)
+    assert good, f'{name}: the analyzer closed no cycle: {sorted(h)}'
     assert set(good) <= set(replay), (sorted(h), sorted(replay))
     assert np.allclose([replay[i] for i in good], [h[i] for i in good], rtol=0.0, atol=1e-6)
-    # The bridge's watchdog sends safe commands answering the newest sample: no span
-    # resyncs after a stall it may have fired in.
-    spans = _exact_spans(answered, published, volts, clock, after_stalls=resync_after)
+    assert np.isnan(u[~taken]).all() and np.isfinite(u[taken]).all()
+    worst = float(np.max(np.abs(u[taken] - drives[taken]))) if taken.any() else math.inf
+    j = np.flatnonzero(answered >= 0)
+    applied = np.abs(volts[j] - drives[answered[j]])
+    report = (f'{name}: {int(taken.sum())} of {steps + 1} samples answered, '
+              f'{int((~published).sum())} not published, '
+              f'{int(np.count_nonzero(answered != np.arange(steps)))} intervals without '
+              f'their own drive; |model drive - sent| max {worst:.3g} V, |applied - sent| '
+              f'max {float(np.max(applied)) if j.size else 0.0:.3g} V')
+    print(report)
+    # 1e-6 V: the same float operations give the same drive, while one sample stepped
+    # differently shifts the later drives by ki*e*dt, ~0.1 V at 0.1 um of error.
+    assert worst <= 1e-6, report
     if estop:
         # The e-stop is the physics of what was applied: the laser of the replayed
-        # commands crosses the window for 3 consecutive samples; the stack is made safe
-        # from then on, whatever the controller sends.
+        # commands crosses the window for 3 consecutive samples.
         out = y > ESTOP_WINDOW_M
-        cross = np.flatnonzero(out[:-2] & out[1:-1] & out[2:])
-        assert cross.size, 'an e-stop the applied drive does not explain'
-        stop = int(cross[0]) + 2
-        spans = [(r, a, min(b, stop)) for r, a, b in spans if a < stop]
-    model, u, _ = _core_timed(answered, volts, published, spans)
-    gaps = [np.zeros(1)]
-    for _, first, end in spans:
-        j = np.arange(first, min(end, steps))
-        j = j[answered[j] >= 0]
-        gaps.append(np.abs(u[answered[j]] - volts[j]))
-    gaps = np.concatenate(gaps)
-    # (a drive the model never made, nan, must fail too)
-    worst = float(np.max(gaps)) if np.isfinite(gaps).all() else math.inf
-    report = (f'{name}: spans {[(a, b) for _, a, b in spans]} of {steps} (resync at '
-              f'{[r[0] for r, _, _ in spans if r is not None]}), '
-              f'{int(np.count_nonzero(answered[:steps] != np.arange(steps)))} intervals '
-              f'without their own drive, {int((~published).sum())} samples skipped; '
-              f'|model drive - applied| max {worst:.3g} V')
-    print(report)
-    # 1e-6 V: the same float operations give the same drive (the bridge's module-volt
-    # scaling rounds at 1e-16 relative, 4e-14 V measured), while one sample the real
-    # controller skipped shifts its later drives by ki*e*dt, ~0.1 V at 0.1 um of error.
-    assert worst <= 1e-6, report
-    span = [i for i in good if i in model and any(
-        START_N + i * PERIOD_N >= a and START_N + (i + 1) * PERIOD_N < b for _, a, b in spans)]
-    assert np.allclose([model[i] for i in span], [h[i] for i in span], rtol=0.0, atol=1e-6)
-    return h, model, span, report
+        assert np.flatnonzero(out[:-2] & out[1:-1] & out[2:]).size, \
+            'an e-stop the applied drive does not explain'
+    if not gate_acted:
+        # (the bridge's module-volt scaling rounds at 1e-16 relative, 4e-14 V measured)
+        assert j.size and float(np.max(applied)) <= 1e-6, report
+    return h
 
 
 def test_table16_1hz_on_simulator_and_on_bridge_is_the_core_loop_under_each_runs_timing(
         tmp_path):
     """The same Table 16 1 Hz point on plant_simulator and on hardware_bridge + emulator.
 
-    Shown exactly for each run: its analyzer's figures are the physics of what the stack
-    got, and the core loop under the run's recorded timing sends, interval by interval,
-    the drives the graph sent. So the two plants' figures differ by their timing only,
-    and agree within the sum of the two runs' jitter effects (asserted, and printed).
+    Shown exactly for each run, whatever the host's load did to its timing: the
+    analyzer's figures are the physics of what the stack got, and the core loop stepped
+    on the samples the run's controller answered sends the drives the controller sent.
+    So the two plants' figures differ by their timing only (printed with each run's
+    timing; not asserted: the host decides it). Less strict than the first version in
+    one way only: it no longer asserts the two runs' figures agree within their jitter
+    effects, which given the exact checks was the triangle inequality and could not fail.
     """
     steps = int(round((START_S + CYCLES / F) * RATE))
     n = steps + 1
-    an_br, diag_br, timing_br = _run_scenario(tmp_path, 'hardware_bridge')
-    an_sim, diag_sim, timing_sim = _run_scenario(tmp_path, 'plant_simulator')
+    an_br, diag_br, timing_br, drives_br = _run_scenario(tmp_path, 'hardware_bridge')
+    an_sim, diag_sim, timing_sim, drives_sim = _run_scenario(tmp_path, 'plant_simulator')
     d_br, d_sim = diag_br.last, diag_sim.last
     c_br = _check_bridge_counts(d_br, steps, timing_br)
     c_sim = _check_plant_counts(d_sim, steps, timing_sim)
     lat_br, lat_sim = _timing(d_br), _timing(d_sim)
-    h_br, model_br, span_br, rep_br = _explained('bridge', an_br, timing_br, steps,
-                                                 estop=int(d_br['estops']) > 0,
-                                                 resync_after=int(d_br['timeouts']) == 0)
-    h_sim, model_sim, span_sim, rep_sim = _explained('simulator', an_sim, timing_sim, steps)
-    # The ideal loop: every sample published, every drive in force over its own interval.
-    ideal = (np.arange(steps), np.zeros(steps), np.ones(n, dtype=bool))
-    h0, _, y0 = _core_timed(*ideal)
+    gate = sum(int(d_br.get(k, 0)) for k in ('timeouts', 'estops', 'slew_limited_commands'))
+    h_br = _explained('bridge', an_br, timing_br, drives_br, steps, gate > 0,
+                      estop=int(d_br['estops']) > 0)
+    h_sim = _explained('simulator', an_sim, timing_sim, drives_sim, steps, False)
+    # The ideal loop: every sample published and answered, every drive in force over its
+    # own interval.
+    every = np.ones(n, dtype=bool)
+    h0, _, y0 = _core_loop(every, every)
     # The default e-stop window (Table 5's stroke + Table 7's overshoot) holds the ideal
     # 0-15 um loop: it reaches the stroke (within the 0.1 um noise) and stays inside.
     assert STROKE - 0.3e-6 < y0.max() < ESTOP_WINDOW_M
-    cycles = sorted(set(span_br) & set(span_sim))
-    report = (f'hysteresis % sim {h_sim} bridge {h_br} ideal {h0}; late sim '
-              f'{c_sim["late_commands"]} + {c_sim["missed_ticks"]} missed, bridge '
-              f'{c_br["late_commands"]} of {steps}; latency ms sim '
-              f'{ {k: round(v * 1e3, 2) for k, v in lat_sim.items()} } bridge '
-              f'{ {k: round(v * 1e3, 2) for k, v in lat_br.items()} }; bridge timeouts '
-              f'{d_br["timeouts"]} estops {d_br["estops"]}; compared {cycles}; load '
-              f'{os.getloadavg()}')
-    print(report)
     # Table 5: < 3 % (Table 16 gives 1.5 % for PI + compensator at 1 Hz on the bench),
     # for the loop under ideal timing; the graph's figures are that loop's under each
-    # run's own timing (checked exactly above), so they meet it where the host keeps
-    # the deadlines: a command held 20-40 ms on the sine's steep part alone moved one
-    # cycle here by 2.3 points (printed, not asserted: the host decides it).
+    # run's own timing (checked exactly above): a command held 20-40 ms on the sine's
+    # steep part alone moved one cycle here by 2.3 points, so they are printed.
     assert sorted(h0) == list(range(CYCLES)) and max(h0.values()) < thesis.SPEC_HYSTERESIS_PERCENT
-    if not cycles:
-        # A stale stretch (a command in force STALE_NS old or more) in every cycle of
-        # one run: the controller may have skipped samples there, and such a cycle is
-        # neither the Table 16 loop nor what the comparison is about.
-        pytest.skip('no full cycle without a stall in both runs (machine too loaded): '
-                    + report + '; ' + rep_br + '; ' + rep_sim)
-    # The jitter each run measured, as what it did to the figure: the core loop under the
-    # run's recorded timing against the ideal timing.
-    e_br = abs(_compared(model_br, cycles) - _compared(h0, cycles))
-    e_sim = abs(_compared(model_sim, cycles) - _compared(h0, cycles))
-    # The two plants' figures agree within the sum of the two jitter effects (+ the
-    # 1e-6 to which each run equals its model). Given the exact checks above this is
-    # the triangle inequality: they are what carries the claim; this is its number.
-    tol = e_br + e_sim + 2e-6
-    print(f'compared cycles {cycles}: sim {_compared(h_sim, cycles):.4f} bridge '
-          f'{_compared(h_br, cycles):.4f} ideal {_compared(h0, cycles):.4f} %; jitter effect '
-          f'bridge {e_br:.4f} sim {e_sim:.4f}; tolerance {tol:.4f} points')
-    assert abs(_compared(h_sim, cycles) - _compared(h_br, cycles)) <= tol
-
-
-def _compared(figures, cycles):
-    """Mean of the figures of the full cycles compared."""
-    return float(np.mean([figures[i] for i in cycles]))
+    print(f'hysteresis % sim {h_sim} bridge {h_br} ideal {h0}; late sim '
+          f'{c_sim["late_commands"]} + {c_sim["missed_ticks"]} missed, bridge '
+          f'{c_br["late_commands"]} of {steps}; latency ms sim '
+          f'{ {k: round(v * 1e3, 2) for k, v in lat_sim.items()} } bridge '
+          f'{ {k: round(v * 1e3, 2) for k, v in lat_br.items()} }; bridge timeouts '
+          f'{d_br["timeouts"]} estops {d_br["estops"]}; load {os.getloadavg()}')
 
 
 # --------------------------------------------------------------------------- fault tests
