@@ -20,6 +20,7 @@ from piezo_flapper_ros.bag.reader import decode_joint_state, open_bag
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.graph import (Client, Collector, Graph, graph_parameters, NODES,
                                      NodeDied, SAFE_VOLTAGE_TOL_V)
+from senders import BySender
 
 RATE = 10000.0                  # Hz: the rate the default PI gains are tuned for
 DT_NS = 100_000
@@ -69,8 +70,11 @@ def _bag_counts(path):
             elif topic == '/diagnostics':
                 msg = bag.deserialize(raw, msgtype)
                 stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-                if any(s.level >= 2 and s.message == 'command timeout' for s in msg.status):
-                    faults.append((t_log, stamp))
+                fault = [s for s in msg.status
+                         if s.level >= 2 and s.message == 'command timeout']
+                if fault:
+                    stalled = {kv.key: kv.value for kv in fault[0].values}['stalled_s']
+                    faults.append((t_log, stamp, float(stalled)))
                 elif faults and all(s.level == 0 for s in msg.status):
                     clears.append(stamp)
     # Every drive command the bag holds and every voltage the stack saw, up to the fault
@@ -97,6 +101,7 @@ def _run_and_kill(tmp_path, node):
             p = state['graph'].procs[node]
             state['pid'] = p.pid
             state['killed_ns'] = time.time_ns()
+            state['t_sim_at_kill_ns'] = int(round(t_sim * 1e9))
             os.kill(p.pid, signal.SIGKILL)
 
     with pytest.raises(NodeDied) as info:
@@ -131,22 +136,23 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
     plant_lives = node != 'plant_simulator'
     in_loop = node in ('reference_generator', 'bouc_wen_compensator', 'pi_controller')
     if in_loop:
-        # The loop is broken: the plant's watchdog raises 'command timeout' no sooner
-        # than lockstep_watchdog_s after it published the step no drive answered, which
-        # is before the kill, or at it (a drive in flight at the kill can land after
-        # it): the fault is stamped with that step. Timed from the step,
-        # not the kill: a loaded host had stalled the loop 0.1 s before the kill once
-        # (fault 0.899 s after the kill).
+        # The loop is broken: the plant's watchdog raises 'command timeout' once the
+        # step no drive answered has waited lockstep_watchdog_s, by the plant's own
+        # clock (its `stalled_s`), and stamps the fault with that step: one the loop
+        # reached at the kill or after it (the runner saw t_sim_at_kill then; a drive in
+        # flight at the kill can land after it). Judged on the plant's records, not the
+        # recorder's arrival times: one CI run's recorder received a step's first
+        # publication 1 s late, with its re-send, under load. Less strict than before
+        # in one way: the stalled step's publication is no longer bounded above by the
+        # kill's wall time (only the recorder's arrival times, host timing, gave that).
         assert faults, 'no command-timeout fault recorded'
         kill_to_fault = (faults[0][0] - state['killed_ns']) * 1e-9
         step_to_fault = (faults[0][0] - first_log[faults[0][1]]) * 1e-9
         print(f'\n{node}: kill -> fault diagnostics {kill_to_fault:.3f} s, its step -> '
-              f'fault {step_to_fault:.3f} s (watchdog {WATCHDOG_S} s); recorder '
-              f'{died.recorder["written"]} messages')
-        # (Both log times are the recorder's arrival times: 50 ms for its own lag, which
-        # differs between the step's arrival and the fault's; measured up to 11 ms.)
-        assert first_log[faults[0][1]] <= state['killed_ns'] + 50_000_000
-        assert step_to_fault >= WATCHDOG_S - 0.05
+              f'fault {step_to_fault:.3f} s as recorded, stalled {faults[0][2]:.3f} s by the '
+              f'plant (watchdog {WATCHDOG_S} s); recorder {died.recorder["written"]} messages')
+        assert faults[0][2] > WATCHDOG_S
+        assert faults[0][1] >= state['t_sim_at_kill_ns']
         # From the fault on the plant steps at safe_voltage: the piezo voltage the
         # measurement reports reaches it (the amplifier's ~kHz bandwidth settles it
         # within a few 0.1 ms steps, docs/model.md).
@@ -173,22 +179,10 @@ def test_sigkill_is_reported_bag_is_complete_and_plant_goes_safe(tmp_path, node)
         # stalled at step 190 for the watchdog's second, the analyzer long dead) is not
         # the kill's: it cleared, the first drive back did, and the loop ran on.
         if plant_lives:
-            assert all(any(c > t for c in clears) for _, t in faults), (faults, clears)
+            assert all(any(c > t for c in clears) for _, t, _ in faults), (faults, clears)
             assert stamps[-1] * 1e-9 > died.t_sim_s
         else:
             assert not faults
-
-
-def _ns(m):
-    return m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-
-
-def _collector_drives(collector):
-    drives = {}
-    for m in collector.messages['drive']:
-        drives.setdefault(m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec,
-                          m.effort[0])
-    return drives
 
 
 def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
@@ -206,8 +200,9 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
     try:
         graph.start()
         col = Collector(client, '', ('measurement', 'drive'))
+        by_sender = BySender(client, '/drive')
         client.wait_for_graph(graph, timeout=60.0)
-        assert client.spin_until(col.matched, 30.0)
+        assert client.spin_until(lambda: col.matched() and by_sender.matched(), 30.0)
         assert client.set_parameters('/plant_simulator', {'running': True})[0][0]
 
         def reach(t_s):
@@ -224,20 +219,11 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
         # watchdog; restarted, it answers the next sample and lockstep resumes.
         os.kill(graph.procs['pi_controller'].pid, signal.SIGKILL)
         assert client.spin_until(lambda: 'pi_controller' in graph.dead(), 10.0)
-        # What comes in before the new process exists came from the old controller (the
-        # collector lags the plant: the old one may have answered steps after the kill
-        # was seen here); its last drives in flight are in within 0.5 s.
-        client.spin_until(lambda: False, 0.5)
-        n_old = len(col.messages['drive'])
         graph.restart('pi_controller')
-
         # The plant steps at safe_voltage until the new controller answers a sample:
-        # wait for one of its drives here (this runner may match its publisher a moment
-        # after the plant did).
-        def new_drive():
-            old = {_ns(m) for m in col.messages['drive'][:n_old]}
-            return any(_ns(m) not in old for m in col.messages['drive'][n_old:])
-        assert client.spin_until(new_drive, 30.0)
+        # wait for one of its drives here, told from the old one's by its publisher
+        # (the old one's last drives may still be in flight, however long the host takes).
+        assert client.spin_until(lambda: len(by_sender.raw) >= 2, 60.0)
         reach(col.last_stamp_ns * 1e-9 + 0.002)
     finally:
         graph.stop()
@@ -249,11 +235,10 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
     # The voltage step at the controller's restart: the new controller's first drive
     # against the voltage the plant's stack held at the sample it answers (the held one,
     # or the safe one after the watchdog).
-    drives = _collector_drives(col)
-    old = sorted({m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-                  for m in col.messages['drive'][:n_old]})
-    new = sorted({m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
-                  for m in col.messages['drive'][n_old:]} - set(old))
+    senders = by_sender.senders()
+    assert len(senders) == 2, f'{len(senders)} publishers of drive, not 2'
+    drives = {**senders[0], **senders[1]}
+    old, new = sorted(senders[0]), sorted(set(senders[1]) - set(senders[0]))
     assert old and new
     v_plant = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec: m.effort[0]
                for m in col.messages['measurement']}

@@ -30,6 +30,7 @@ from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes.common import (entry, joint_state, lockstep_publisher,
                                             lockstep_subscription, RUN_TIME, stamp_to_ns)
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+from senders import BySender
 
 RATE = 500.0                 # Hz, module docstring
 F = 1.0                      # Hz, Table 16's middle point
@@ -296,16 +297,37 @@ def _ns(m):
     return stamp_to_ns(m.header.stamp)
 
 
-def _outage(stamps, after_ns):
-    """Index of the last drive before the first gap of more than 0.5 s after after_ns.
+class _Return:
+    """When a restarted node's subscription on `topic` is back in the graph (wall ns).
 
-    Drives come a period apart, stalls stay under command_timeout_s (a fault otherwise),
-    and a restarted controller took 0.9 s or more to drive again.
+    poll() looks at most every 50 ms (a graph query per spin would cost the loop's CPU)
+    and always returns True, so it can ride along in a spin_until predicate.
     """
-    for i in range(len(stamps) - 1):
-        if stamps[i] >= after_ns and stamps[i + 1] - stamps[i] > 500_000_000:
-            return i
-    return None
+
+    def __init__(self, client, node, topic):
+        self.client, self.node, self.topic = client, node, topic
+        self.after = None     # the restart's wall time: look from then on
+        self.at = None
+        self._next = 0.0
+        # A SIGKILLed node's endpoints linger in discovery until its lease ends: the new
+        # one is the one with a GID not seen before the kill.
+        self._old = set(self._gids())
+
+    def _gids(self):
+        return [bytes(i.endpoint_gid) for i in
+                self.client.node.get_subscriptions_info_by_topic(self.topic)
+                if i.node_name == self.node]
+
+    def since(self, t_ns):
+        self.after, self.at = t_ns, None
+
+    def poll(self):
+        if self.after is None or self.at is not None or time.monotonic() < self._next:
+            return True
+        self._next = time.monotonic() + 0.05
+        if set(self._gids()) - self._old:
+            self.at = time.time_ns()
+        return True
 
 
 def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_voltage_step():
@@ -335,6 +357,7 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
         # Serialised until read: deserialising 1000 messages a second here would take the
         # CPU the restarted analyzer needs to start beside the real-time loop.
         col = Collector(client, '', ('measurement', 'drive', 'analysis'), raw=True)
+        by_sender = BySender(client, '/drive')
         diag = PlantDiagnostics(client)
         client.wait_for_graph(graph, 60.0)
         assert client.spin_until(col.matched, 30.0)
@@ -344,15 +367,21 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
         # The run's origin, as every node takes it (the first sample may not be ours).
         origin = _ns(first) - int(round(entry(first, RUN_TIME, 'position') * 1e9))
 
+        back = _Return(client, 'hysteresis_analyzer', '/measurement')
+        assert back._old, 'the analyzer is not subscribed to measurement'
+
         def reach(run_s):
             # By the wall clock the plant stamps with, not by what this runner has seen
             # (it may lag the loop by seconds: it runs under time sharing).
-            client.spin_until(lambda: time.time_ns() - origin >= run_s * 1e9, 60.0)
+            client.spin_until(lambda: back.poll() and time.time_ns() - origin >= run_s * 1e9,
+                              60.0)
             assert not graph.dead(), graph.dead()
 
+        killed = {}
         for name, at in kill_at.items():
             reach(at)
             os.kill(graph.procs[name].pid, 9)
+            killed[name] = time.time_ns()
             assert client.spin_until(lambda: name in graph.dead(), 10.0)
             pid = graph.restart(name)
             # The controller is in the loop: at the loop's priority from the start (under
@@ -361,11 +390,21 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
             # discovery at a real-time priority would starve this runner meanwhile.
             if name == 'pi_controller':
                 _fifo(pid)
+            else:
+                back.since(time.time_ns())
         steps = int(round(seconds * RATE))
-        assert client.spin_until(lambda: int(diag.last.get('steps', -1)) >= steps, 90.0), \
-            diag.last
-        client.spin_until(lambda: len(col.messages['analysis']) >= cycles - 2, 10.0)
-        client.spin_until(lambda: False, 0.5)
+        assert client.spin_until(
+            lambda: back.poll() and int(diag.last.get('steps', -1)) >= steps, 90.0), diag.last
+        # The analyzer's backlog: what it received it publishes, however late the host
+        # lets it (its topic going quiet for 2 s, after the loop has stopped).
+        quiet = [-1, time.monotonic()]
+
+        def settled():
+            n = len(col.messages['analysis'])
+            if n != quiet[0]:
+                quiet[:] = [n, time.monotonic()]
+            return time.monotonic() - quiet[1] >= 2.0
+        client.spin_until(settled, 60.0)
     finally:
         graph.stop()
         client.close()
@@ -388,12 +427,12 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
     for m in col.messages['measurement']:
         meas.setdefault(_ns(m), m.effort[0])
     drives = sorted({_ns(m): m.effort[0] for m in col.messages['drive']}.items())
-    stamps = [t for t, _ in drives]
-    kill_ns = origin + int(round((kill_at['pi_controller'] - 0.5) * 1e9))
-    i = _outage(stamps, kill_ns)
-    assert i is not None, 'no outage in the drives after the controller was killed'
-    last_old, t_new = stamps[i], stamps[i + 1]
-    old, new = drives[:i + 1], drives[i + 1:]
+    senders = by_sender.senders()
+    # The controller that was killed, and the one started in its place.
+    assert len(senders) == 2, f'{len(senders)} publishers of drive, not 2'
+    old, new = (sorted(d.items()) for d in senders)
+    last_old, t_new = old[-1][0], new[0][0]
+    assert last_old < killed['pi_controller'] and t_new > last_old
     # The loop's own steps while it tracked the sine, before the kill.
     steady = [v for t, v in old if t - origin >= (START_S + 0.1) * 1e9]
     normal = max(abs(b - a) for a, b in zip(steady, steady[1:]))
@@ -474,9 +513,21 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
     # published sample, which a late tick leaves behind the deadline that tripped it:
     # seen once here, the fault 44 ms after the last drive seen.
     assert TIMEOUT_S * 1e9 - 10 * dt_ns <= t_fault - last_old <= TIMEOUT_S * 1e9 + 10 * dt_ns
-    # Killed 1.3 s into the sine, the analyzer cannot have seen cycle 0 or 1 whole again;
-    # started under time sharing it publishes only on a host that keeps the loop's pace.
-    assert restarted and min(restarted) >= 2, restarted
+    # Killed 1.3 s into the sine, the analyzer cannot have seen cycle 0 or 1 whole again.
+    assert all(k >= 2 for k in restarted), restarted
+    # Started under time sharing beside the real-time loop, its ~2 s start ends when the
+    # host lets it: the cycles it can close are those that began after its subscription
+    # was back in the graph (the runner's own record of it); with none, nothing to check.
+    possible = [k for k in range(2, cycles)
+                if back.at is not None and back.at <= origin + (START_S + k / F) * 1e9]
+    if not possible:
+        pytest.skip('the restarted analyzer was back in the graph '
+                    + ('never' if back.at is None else
+                       f'{(back.at - origin) * 1e-9 - START_S:.2f} s into the sine')
+                    + f', too late for a full cycle of the {cycles}')
+    # Every full cycle after its return is published (it drops only cycles whose input
+    # cannot come, and no input is lost on a reliable topic after the match).
+    assert set(possible[1:]) <= set(restarted), (possible, restarted)
     # Bumpless: the new controller starts from the voltage the stack held at the sample
     # it answers, no further from it than the loop's own steps before the kill.
     assert math.isfinite(bump) and abs(bump) <= normal

@@ -546,7 +546,12 @@ class PlantSimulator(Node):
                        ('handover_max_step_v', repr(float(self.plant.handover_max_step_v))),
                        ('drive_f_hz', repr(float(self.plant.drive_f_hz))),
                        ('rate_f_eq_hz', repr(float(self.plant.rate_f_eq_hz)))]
-        if not self.lockstep:
+        if self.lockstep:
+            # Wall time since the step awaiting its drive was first published (in a fault:
+            # the step that stalled), by the plant's own clock: the bag shows the watchdog's
+            # reason without the recorder's arrival times.
+            values.append(('stalled_s', repr(_monotonic() - self._step_wall)))
+        else:
             values += [('control_rate_hz', repr(self.rate_hz)),
                        ('drive_v', repr(float(self.command))),
                        ('drive_min_v', repr(float(self._drive_range[0]))),
