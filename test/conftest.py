@@ -3,6 +3,7 @@
 import faulthandler
 import fcntl
 import os
+import re
 
 import pytest
 
@@ -81,3 +82,56 @@ def pytest_runtest_protocol(item, nextitem):
         yield
     finally:
         faulthandler.cancel_dump_traceback_later()
+
+
+# Fast DDS shared-memory files: a segment or port is in use while its lock file
+# (`_el`/`_sl`) is flocked by a live process; a SIGKILLed node leaves them unlocked.
+_SHM = '/dev/shm'
+_SHM_LOCK = re.compile(r'^fastdds_(?:[0-9a-z]{16}|port\d{1,5})_[es]l$')
+_shm_before = set()
+
+
+def _shm_names():
+    try:
+        return set(os.listdir(_SHM))
+    except OSError:
+        return set()
+
+
+def _unlocked(path):
+    try:
+        with open(path, 'ab') as f:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except OSError:
+        return False
+
+
+def remove_stale_shm(before):
+    """Remove the unlocked Fast DDS files not in `before`; return how many went.
+
+    Only files that appeared since `before` was taken, and only those no live process
+    holds: what the suite's killed nodes left, never another program's.
+    """
+    removed = 0
+    for name in sorted(_shm_names() - before):
+        if not _SHM_LOCK.match(name) or not _unlocked(os.path.join(_SHM, name)):
+            continue
+        base = name[:-3]
+        for victim in (base, name, f'sem.{base}_mutex'):
+            if victim in before:
+                continue
+            try:
+                os.remove(os.path.join(_SHM, victim))
+                removed += 1
+            except OSError:
+                pass
+    return removed
+
+
+def pytest_sessionstart(session):
+    _shm_before.update(_shm_names())
+
+
+def pytest_sessionfinish(session, exitstatus):
+    remove_stale_shm(_shm_before)

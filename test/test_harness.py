@@ -80,3 +80,43 @@ def test_a_hang_below_python_ends_the_run_with_every_threads_stack(tmp_path, whe
     assert 'Timeout (0:00:04)!' in r.stderr, r.stderr
     assert '_deadlock' in r.stderr and ('stuck_setup' in r.stderr) == (where != 'interpreter')
     assert 'passed' not in r.stdout
+
+
+def test_stale_fast_dds_files_go_and_live_or_older_ones_stay():
+    """conftest.remove_stale_shm: what a SIGKILLed node left goes, nothing else.
+
+    Three segments as Fast DDS lays them out (the segment, its `_el` lock file): one
+    left unlocked (its owner died), one whose lock is held (a live process), one that
+    was there before the run. And a port with its mutex, unlocked. Only the unlocked
+    new ones may go.
+    """
+    import fcntl
+
+    from conftest import remove_stale_shm
+    tag = os.urandom(6).hex()
+    names = {k: f'fastdds_{k}{tag}{"0" * (15 - len(tag))}' for k in 'abc'}
+    port = f'fastdds_port{int(tag[:4], 16) % 90000 + 10000}'
+    older = {names['c'], names['c'] + '_el'}
+    made = [n + s for n in names.values() for s in ('', '_el')]
+    made += [port, port + '_el', f'sem.{port}_mutex']
+    for n in made:
+        open(os.path.join('/dev/shm', n), 'w').close()
+    before = (set(os.listdir('/dev/shm')) - set(made)) | older
+    held = open(os.path.join('/dev/shm', names['b'] + '_el'), 'ab')
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        # (flock locks belong to the open file: the one held above blocks this process's
+        # own check too, as another process's would.)
+        assert remove_stale_shm(before) == 5     # the dead segment (2 files), port (3)
+        left = set(os.listdir('/dev/shm'))
+        assert not {names['a'], names['a'] + '_el', port, port + '_el',
+                    f'sem.{port}_mutex'} & left
+        # The live and the older ones stayed.
+        assert {names['b'], names['b'] + '_el'} | older <= left
+    finally:
+        held.close()
+        for n in made:
+            try:
+                os.remove(os.path.join('/dev/shm', n))
+            except OSError:
+                pass
