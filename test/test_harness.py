@@ -120,3 +120,24 @@ def test_stale_fast_dds_files_go_and_live_or_older_ones_stay():
                 os.remove(os.path.join('/dev/shm', n))
             except OSError:
                 pass
+
+
+def test_soak_reads_pytest_closing_line_and_slowest_test():
+    """scripts/soak.py's per-run line comes from pytest's own summary, as CI prints it."""
+    sys.path.insert(0, os.path.join(ROOT, 'scripts'))
+    try:
+        import soak
+    finally:
+        sys.path.pop(0)
+    log = textwrap.dedent('''\
+        ============================= slowest 10 durations =============================
+        43.12s call     test/test_multihost.py::test_past_lease
+        20.00s call     test/test_faults.py::test_sigkill
+        ======= 1 failed, 463 passed, 4 skipped, 2 warnings in 655.20s (0:10:55) =======
+        ''')
+    counts, slow = soak.summary(log)
+    assert counts == {'failed': 1, 'passed': 463, 'skipped': 4}
+    assert slow == '43 s test/test_multihost.py::test_past_lease'
+    # No closing line (the run died before pytest's summary): nothing counted, so the
+    # run is red.
+    assert soak.summary('Traceback (most recent call last):\n') == ({}, '')

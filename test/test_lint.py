@@ -7,7 +7,7 @@ import sys
 import xml.etree.ElementTree as ET
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SOURCES = ['piezo_flapper_ros', 'test', 'benchmarks', 'setup.py']
+SOURCES = ['piezo_flapper_ros', 'test', 'benchmarks', 'scripts', 'setup.py']
 
 
 def _run(*args):
