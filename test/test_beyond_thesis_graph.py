@@ -18,6 +18,7 @@ from piezo_flapper_ros.core.metrics import inner_mean
 from piezo_flapper_ros.core.plant import PlantParams
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.nodes import plant_simulator
 from piezo_flapper_ros.nodes.common import stamp_to_ns
 
 RATE = 10000.0
@@ -27,6 +28,8 @@ STROKE = thesis.CLOSED_LOOP_STROKE_M
 # the mismatch the adaptive mode has to find (test_adaptive.py uses the same pair).
 PLANT_SET = NAMED_SETS['table15_1Hz_triangle']
 SEED = NAMED_SETS['table12']
+PLANT_DIAG_PERIOD_S = next(p.default for p in plant_simulator.RUN_SPECS
+                           if p.name == 'diagnostics_period_s')
 
 
 def _bw(prefix_params):
@@ -56,11 +59,17 @@ def _run(params, f, cycles, processes=False, during=None, topics=(), col_ref=Non
             col_ref.append(col)
         client.wait_for_graph(graph, timeout=60.0)
         assert client.spin_until(col.matched, 30.0)
-        run_lockstep(client, graph, int(round(cycles / f * RATE)) * DT_NS, col, 300.0,
+        end_ns = int(round(cycles / f * RATE)) * DT_NS
+        run_lockstep(client, graph, end_ns, col, 300.0,
                      on_progress=during and (lambda t_s: during(client, t_s)))
         client.spin_until(lambda: len(col.messages['analysis']) >= cycles, 60.0)
-        # The plant's last diagnostics (sent every 0.1 s of plant time) are in.
-        client.spin_until(lambda: False, 0.3)
+        # The plant's last diagnostics: it sends one every diagnostics_period_s of plant
+        # time, so the last of the run is stamped within one period of its end.
+        period_ns = int(round(PLANT_DIAG_PERIOD_S * 1e9))
+        assert client.spin_until(lambda: any(
+            stamp_to_ns(a.header.stamp) >= end_ns - period_ns and
+            any(s.name == '/plant_simulator' for s in a.status) for a in diags), 60.0), \
+            'the plant\'s last diagnostics never came'
         return col, diags
     finally:
         graph.stop()
