@@ -4,6 +4,8 @@ import faulthandler
 import fcntl
 import os
 import re
+import resource
+import time
 
 import pytest
 
@@ -55,6 +57,12 @@ def ros_isolation(monkeypatch):
         lock.close()
 
 
+# Where the suite's time goes, load or not: PFR_TEST_PROFILE=<file> writes each test's
+# wall time and the CPU time of this process and its reaped children, slowest first.
+_PROFILE = os.environ.get('PFR_TEST_PROFILE')
+_profile = []
+
+
 _stderr_fd = []
 
 
@@ -78,10 +86,13 @@ def pytest_runtest_protocol(item, nextitem):
     """
     # faulthandler's watchdog is a C thread: it acts even when Python cannot.
     faulthandler.dump_traceback_later(_HANG_S, exit=True, file=_real_stderr(item.config))
+    wall, cpu = time.monotonic(), _cpu_s() if _PROFILE else 0.0
     try:
         yield
     finally:
         faulthandler.cancel_dump_traceback_later()
+        if _PROFILE:
+            _profile.append((time.monotonic() - wall, _cpu_s() - cpu, item.nodeid))
 
 
 # Fast DDS shared-memory files: a segment or port is in use while its lock file
@@ -135,3 +146,17 @@ def pytest_sessionstart(session):
 
 def pytest_sessionfinish(session, exitstatus):
     remove_stale_shm(_shm_before)
+
+
+def _cpu_s():
+    me, kids = (resource.getrusage(w) for w in (resource.RUSAGE_SELF,
+                                                resource.RUSAGE_CHILDREN))
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def pytest_unconfigure(config):
+    if _PROFILE and _profile:
+        with open(_PROFILE, 'w') as f:
+            f.write('wall_s\tcpu_s\ttest\n')
+            for wall, cpu, name in sorted(_profile, reverse=True):
+                f.write(f'{wall:.2f}\t{cpu:.2f}\t{name}\n')
