@@ -102,7 +102,12 @@ def run(seconds, rate, analyzer, tmp):
     from rclpy.executors import SingleThreadedExecutor
 
     stats = os.path.join(tmp, 'target_stats.json')
+    key_file = os.path.join(tmp, 'bridge.key')      # protocol version 2: a shared key
+    if not os.path.exists(key_file):
+        from piezo_flapper_ros.bridge.protocol import write_key_file
+        write_key_file(key_file)
     target = _popen([sys.executable, '-m', 'piezo_flapper_ros.bridge.target', '--port', '0',
+                     '--key-file', key_file,
                      '--rate', str(rate), '--stats', stats, '--record-ticks'],
                     stdout=subprocess.PIPE, text=True)
     procs = [target]
@@ -114,7 +119,8 @@ def run(seconds, rate, analyzer, tmp):
     stroke = thesis.CLOSED_LOOP_STROKE_M
     listeners = 3 if analyzer else 2
     nodes = {
-        'hardware_bridge': {'target_port': port, 'control_rate_hz': rate, 'running': False,
+        'hardware_bridge': {'target_port': port, 'key_file': key_file,
+                            'control_rate_hz': rate, 'running': False,
                             'min_subscribers': listeners, 'estop_min_m': -20e-6,
                             'estop_max_m': 20e-6},
         'reference_generator': {'kind': 'sine', 'amplitude': stroke / 2,

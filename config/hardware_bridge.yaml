@@ -8,9 +8,11 @@
     backend: 'udp'
     # Address of the real-time target; read-only
     target_host: '127.0.0.1'
+    # Path of the file holding the key shared with the target (mode 0600, at least 32 bytes; the key itself is never a parameter); udp backend; docs/protocol.md, Key handling; read-only
+    key_file: ''
     # UDP port of the real-time target; docs/protocol.md; read-only
     target_port: 15230
-    # UDP port the bridge binds (0: any free port); read-only
+    # UDP port the bridge binds, on the interface that routes to target_host only (0: any free port); read-only
     local_port: 0
     # Sample rate of the target's loop (must match it) [Hz]; Section 1.4: laser at 1 kHz; read-only
     control_rate_hz: 1000.0

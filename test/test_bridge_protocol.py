@@ -5,11 +5,12 @@ checked exactly; the emulator runs in-process against a plain UDP socket, and wh
 sends is compared with the core Plant stepped with the AO values it reports applying.
 """
 
+import hmac
 import math
+import os
 import socket
 import threading
 import time
-import zlib
 
 from hypothesis import given, settings, strategies as st
 import numpy as np
@@ -27,32 +28,44 @@ u32 = st.integers(min_value=0, max_value=2**32 - 1)
 
 # --------------------------------------------------------------------------- packets
 
+KEY = P.LinkKey(b'example key: never use this one!')     # docs/protocol.md's example key
+
+
 def test_docs_example_command_bytes():
-    # docs/protocol.md, "Example": session 0x11223344, seq 7, t 1 ms, answers 41, 2.25 V.
-    doc = bytes.fromhex('50 46 52 42 01 01 00 00 44 33 22 11 07 00 00 00 40 42 0f 00 00 00 00 00'
-                        ' 29 00 00 00 01 00 00 00 00 00 00 00 00 00 02 40 ca ca 66 56')
-    pkt = P.Command(seq=7, t_ns=1_000_000, answers=41, ao=(2.25,), session=0x11223344)
-    assert P.encode(pkt) == doc
-    assert P.decode(doc) == pkt
+    # docs/protocol.md, "Example": session 0x11223344, peer (challenge) 0x55667788, seq 7,
+    # counter 9, t 1 ms, answers 41, 2.25 V, under the example key.
+    doc = bytes.fromhex(
+        '50 46 52 42 02 01 00 00 44 33 22 11 88 77 66 55 07 00 00 00 00 00 00 00'
+        ' 09 00 00 00 00 00 00 00 40 42 0f 00 00 00 00 00 29 00 00 00 01 00 00 00'
+        ' 00 00 00 00 00 00 02 40 9c 01 31 90 e9 4f e2 93 85 93 71 97 95 b3 61 b1'
+        ' de 8e 01 ff 11 5a b0 80 51 d8 b5 00 0e 4a 59 63')
+    pkt = P.Command(seq=7, t_ns=1_000_000, answers=41, ao=(2.25,), session=0x11223344,
+                    peer=0x55667788, counter=9)
+    assert P.encode(pkt, KEY, P.HOST) == doc
+    assert P.decode(doc, KEY, P.HOST) == pkt
+    # The tag is HMAC-SHA256 of the rest under the host-to-target subkey, as documented.
+    sub = hmac.digest(b'example key: never use this one!', b'PFRB v2 host to target', 'sha256')
+    assert doc[-32:] == hmac.digest(sub, doc[:-32], 'sha256')
     # 2.25 V at AO0 is 45 V at the piezo with the amplifier's gain 20 (Section 4.2).
     assert P.Scaling().piezo_from_ao(2.25) == pytest.approx(45.0)
 
 
-def test_crc_is_ieee_crc32_and_sizes_are_as_documented():
-    assert zlib.crc32(b'123456789') == 0xCBF43926       # the CRC-32 check value
-    assert P.HEADER_SIZE == 24
+def test_sizes_are_as_documented():
+    assert P.HEADER_SIZE == 40 and P.TAG_SIZE == 32
     sample = P.Sample(seq=1, t_ns=2, ai=(0.0, 0.0, 0.0), ao=(0.0,))
     hb = P.Heartbeat(seq=1, t_ns=2, state=P.STATE_RUN, rate_hz=1e3,
                      counters=tuple(range(len(P.TARGET_COUNTERS))))
-    assert len(P.encode(sample)) == 72
-    assert len(P.encode(hb)) == 108
+    assert len(P.encode(sample, KEY, P.TARGET)) == 116
+    assert len(P.encode(hb, KEY, P.TARGET)) == 204       # 28 counters
+    assert len(P.encode(P.Heartbeat(seq=1, t_ns=2, state=0, rate_hz=1e3), KEY, P.HOST)) == 92
 
 
-@given(seq=u32, t=st.integers(0, 2**64 - 1), answers=u32, session=u32,
-       ao=st.lists(finite, min_size=0, max_size=4))
-def test_command_round_trip(seq, t, answers, session, ao):
-    pkt = P.Command(seq=seq, t_ns=t, answers=answers, ao=tuple(ao), session=session)
-    assert P.decode(P.encode(pkt)) == pkt
+@given(seq=u32, t=st.integers(0, 2**64 - 1), answers=u32, session=u32, peer=u32,
+       counter=st.integers(0, 2**64 - 1), ao=st.lists(finite, min_size=0, max_size=4))
+def test_command_round_trip(seq, t, answers, session, peer, counter, ao):
+    pkt = P.Command(seq=seq, t_ns=t, answers=answers, ao=tuple(ao), session=session,
+                    peer=peer, counter=counter)
+    assert P.decode(P.encode(pkt, KEY, P.HOST), KEY, P.HOST) == pkt
 
 
 @given(seq=u32, ai=st.lists(finite, min_size=3, max_size=3), ao=st.lists(finite, max_size=2),
@@ -60,48 +73,105 @@ def test_command_round_trip(seq, t, answers, session, ao):
 def test_sample_round_trip(seq, ai, ao, applied, latency, flags):
     pkt = P.Sample(seq=seq, t_ns=5, ai=tuple(ai), ao=tuple(ao), applied_answers=applied,
                    latency_ns=latency, flags=flags)
-    assert P.decode(P.encode(pkt)) == pkt
+    assert P.decode(P.encode(pkt, KEY, P.TARGET), KEY, P.TARGET) == pkt
 
 
-@given(counters=st.lists(u32, max_size=20), state=st.integers(0, 2),
-       rate=st.floats(1.0, 1e5))
-def test_heartbeat_round_trip(counters, state, rate):
-    pkt = P.Heartbeat(seq=3, t_ns=4, state=state, rate_hz=rate, counters=tuple(counters))
-    assert P.decode(P.encode(pkt)) == pkt
+@given(counters=st.lists(u32, max_size=40), state=st.integers(0, 2),
+       rate=st.floats(1.0, 1e5), challenge=u32)
+def test_heartbeat_round_trip(counters, state, rate, challenge):
+    pkt = P.Heartbeat(seq=3, t_ns=4, state=state, rate_hz=rate, counters=tuple(counters),
+                      challenge=challenge)
+    assert P.decode(P.encode(pkt, KEY, P.TARGET), KEY, P.TARGET) == pkt
 
 
-def test_every_single_bit_flip_is_detected():
-    # CRC-32 detects all single-bit errors; a flip in magic/version is refused before it.
-    data = P.encode(P.Sample(seq=9, t_ns=10, ai=(5.0, 1.0, 2.0), ao=(1.5,)))
+def test_every_single_bit_flip_is_refused():
+    # A flip in the magic or version is refused before the tag, any other by the tag.
+    data = P.encode(P.Sample(seq=9, t_ns=10, ai=(5.0, 1.0, 2.0), ao=(1.5,)), KEY, P.TARGET)
     for i in range(len(data) * 8):
         bad = bytearray(data)
         bad[i // 8] ^= 1 << (i % 8)
         with pytest.raises(P.ProtocolError):
-            P.decode(bytes(bad))
+            P.decode(bytes(bad), KEY, P.TARGET)
+    with pytest.raises(P.AuthError):
+        P.decode(data[:-1] + bytes([data[-1] ^ 1]), KEY, P.TARGET)
+
+
+def test_a_packet_is_authentic_under_its_own_key_and_direction_only():
+    data = P.encode(P.Command(seq=1, t_ns=0, answers=0, ao=(1.0,)), KEY, P.HOST)
+    with pytest.raises(P.AuthError):
+        P.decode(data, P.LinkKey.generate(), P.HOST)       # another key
+    with pytest.raises(P.AuthError):
+        P.decode(data, KEY, P.TARGET)                      # reflected back to its sender
 
 
 def test_bad_version_magic_length_and_type_are_refused():
-    good = P.encode(P.Command(seq=1, t_ns=0, answers=0, ao=(0.0,)))
+    def sealed(body):
+        return body + KEY.tag(body, P.HOST)
 
-    def resealed(body):
-        return body + zlib.crc32(body).to_bytes(4, 'little')
-
-    body = bytearray(good[:-4])
-    body[4] = 2                                              # version 2
-    with pytest.raises(P.ProtocolError, match='version 2'):
-        P.decode(resealed(bytes(body)))
-    body = bytearray(good[:-4])
+    good = P.encode(P.Command(seq=1, t_ns=0, answers=0, ao=(0.0,)), KEY, P.HOST)
+    body = bytearray(good[:-32])
     body[5] = 9                                              # unknown type
     with pytest.raises(P.ProtocolError, match='unknown packet type'):
-        P.decode(resealed(bytes(body)))
+        P.decode(sealed(bytes(body)), KEY, P.HOST)
     with pytest.raises(P.ProtocolError, match='length'):
-        P.decode(resealed(good[:-4] + b'\x00' * 8))          # an extra channel's worth
+        P.decode(sealed(good[:-32] + b'\x00' * 8), KEY, P.HOST)   # an extra channel's worth
     with pytest.raises(P.ProtocolError):
-        P.decode(good[:10])
-    with pytest.raises(P.CrcError):
-        P.decode(good[:-1] + bytes([good[-1] ^ 0xFF]))
+        P.decode(good[:10], KEY, P.HOST)
     with pytest.raises(P.ProtocolError, match='magic'):
-        P.decode(b'XXXX' + good[4:])
+        P.decode(b'XXXX' + good[4:], KEY, P.HOST)
+    # Version 1 (CRC-32 trailer, no tag): refused by its version byte, whatever follows.
+    v1 = bytes.fromhex('50 46 52 42 01 01 00 00 44 33 22 11 07 00 00 00 40 42 0f 00 00 00 00'
+                       ' 00 29 00 00 00 01 00 00 00 00 00 00 00 00 00 02 40 ca ca 66 56')
+    with pytest.raises(P.VersionError, match='version 1'):
+        P.decode(v1, KEY, P.HOST)
+
+
+@pytest.mark.parametrize('value', [math.nan, math.inf, -math.inf])
+def test_non_finite_values_are_refused_by_the_decoder(value):
+    for pkt, sender in ((P.Command(seq=1, t_ns=0, answers=0, ao=(value,)), P.HOST),
+                        (P.Sample(seq=1, t_ns=0, ai=(value, 0.0, 0.0), ao=(0.0,)), P.TARGET),
+                        (P.Heartbeat(seq=1, t_ns=0, state=1, rate_hz=value), P.HOST)):
+        with pytest.raises(P.ValueRefused):
+            P.decode(P.encode(pkt, KEY, sender), KEY, sender)
+
+
+def test_replay_window_accepts_each_counter_once_and_none_too_old():
+    w = P.ReplayWindow(size=64)
+    assert not w.accept(0)                          # counters start at 1
+    assert [w.accept(c) for c in (1, 3, 2, 3, 2)] == [True, True, True, False, False]
+    assert w.accept(100) and w.accept(37) and not w.accept(36)   # 100 - 64 = 36: too old
+    assert w.accept(1000) and not w.accept(100)     # a jump past the window forgets it all
+
+
+def _key_path(tmp_path, content=None, mode=0o600):
+    path = tmp_path / f'k{len(list(tmp_path.iterdir()))}.key'
+    path.write_bytes(content if content is not None else b'ab' * 32 + b'\n')
+    path.chmod(mode)
+    return str(path)
+
+
+def test_key_file_is_read_and_refused_when_unsafe(tmp_path):
+    key = P.load_key(_key_path(tmp_path))
+    # The trailing newline is not part of the key: the same packet tag as b'ab' * 32.
+    assert key.tag(b'x', P.HOST) == P.LinkKey(b'ab' * 32).tag(b'x', P.HOST)
+    assert 'ab' not in repr(key)                    # never printed
+    cases = [('', 'no key file given'),
+             (str(tmp_path / 'missing'), 'No such file'),
+             (_key_path(tmp_path, mode=0o640), 'mode 0640'),
+             (_key_path(tmp_path, mode=0o604), 'mode 0604'),
+             (_key_path(tmp_path, b'short key\n'), 'holds 9 bytes'),
+             (_key_path(tmp_path, b'x' * 5000), 'longer than 4096'),
+             (str(tmp_path), 'not a regular file')]
+    for path, why in cases:
+        with pytest.raises(P.KeyFileError, match=why):
+            P.load_key(path)
+    fifo = tmp_path / 'fifo'
+    os.mkfifo(fifo, 0o600)
+    with pytest.raises(P.KeyFileError, match='not a regular file'):
+        P.load_key(str(fifo))                       # opened without blocking, refused
+    if os.geteuid() != 0:                           # root reads anything
+        with pytest.raises(P.KeyFileError, match='Permission denied'):
+            P.load_key(_key_path(tmp_path, mode=0o000))
 
 
 # --------------------------------------------------------------------------- sequences
@@ -295,19 +365,37 @@ def test_gate_never_lets_out_of_window_or_too_fast_values_through(events):
 class _Host:
     """A bare host end: heartbeats RUN, answers each new sample with a fixed AO."""
 
-    def __init__(self, port, ao=None):
+    def __init__(self, port, ao=None, key=None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # As the bridge's: a test process starved for a few hundred ms on a loaded host
+        # must not lose samples in its receive buffer.
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind(('127.0.0.1', 0))
         self.sock.settimeout(0.5)
         self.addr = ('127.0.0.1', port)
+        self.end = P.HostEnd(key or KEY)
         self.ao = ao
         self.samples = []
         self.heartbeats = []
         self.seq = 0
 
+    def send(self, pkt):
+        self.sock.sendto(self.end.seal(pkt), self.addr)
+
     def heartbeat(self, state=P.STATE_RUN):
-        self.sock.sendto(P.encode(P.Heartbeat(seq=0, t_ns=0, state=state, rate_hz=1e3)),
-                         self.addr)
+        self.send(P.Heartbeat(seq=0, t_ns=0, state=state, rate_hz=1e3))
+
+    def receive(self):
+        """The next packet the host end accepts, or None after the socket's timeout."""
+        try:
+            data = self.sock.recv(2048)
+        except socket.timeout:
+            return None
+        challenge = self.end.challenge
+        pkt = self.end.open(data)
+        if pkt is not None and self.end.challenge != challenge:
+            self.heartbeat()        # answer the target's challenge at once
+        return pkt
 
     def run(self, n, answer=True):
         self.heartbeat()
@@ -317,9 +405,8 @@ class _Host:
             if time.monotonic() - last_hb > 0.05:
                 self.heartbeat()
                 last_hb = time.monotonic()
-            try:
-                pkt = P.decode(self.sock.recv(2048))
-            except socket.timeout:
+            pkt = self.receive()
+            if pkt is None:
                 continue
             if isinstance(pkt, P.Heartbeat):
                 self.heartbeats.append(pkt)
@@ -327,12 +414,12 @@ class _Host:
             self.samples.append(pkt)
             if answer and self.ao is not None:
                 self.seq += 1
-                self.sock.sendto(P.encode(P.Command(seq=self.seq, t_ns=0, answers=pkt.seq,
-                                                    ao=(self.ao(pkt.seq),))), self.addr)
+                self.send(P.Command(seq=self.seq, t_ns=0, answers=pkt.seq,
+                                    ao=(self.ao(pkt.seq),)))
 
 
 def _emulator(**kw):
-    emu = TargetEmulator(TargetConfig(port=0, **kw))
+    emu = TargetEmulator(TargetConfig(port=0, key=KEY, **kw))
     th = threading.Thread(target=emu.run, daemon=True)
     th.start()
     return emu, th
@@ -416,10 +503,7 @@ def test_emulator_goes_safe_when_the_host_goes_silent():
         deadline = t_silent + 5.0
         safe = None
         while safe is None and time.monotonic() < deadline:
-            try:
-                pkt = P.decode(host.sock.recv(2048))
-            except socket.timeout:
-                continue
+            pkt = host.receive()
             if isinstance(pkt, P.Heartbeat) and pkt.state == P.STATE_SAFE:
                 safe = pkt
     finally:
@@ -430,24 +514,35 @@ def test_emulator_goes_safe_when_the_host_goes_silent():
     assert emu.plant.output.v_piezo == pytest.approx(5.0, abs=1e-6)
 
 
-def test_emulator_refuses_bad_configuration_in_one_line(capsys):
+def test_emulator_refuses_bad_configuration_in_one_line(capsys, tmp_path):
     from piezo_flapper_ros.bridge.target import main
-    assert main(['--port', '0', '--drop', '0.7', '--reorder', '0.6']) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and 'must not exceed 1' in err
+    key = _key_path(tmp_path)
+    for argv, why in ((['--drop', '0.7', '--reorder', '0.6'], 'must not exceed 1'),
+                      ([], 'no key file given'),
+                      (['--v-max', 'nan'], 'v_min < v_max'),
+                      (['--safe-voltage', '-30'], 'safe_voltage -30.0 V must lie'),
+                      (['--slew-limit', '0'], 'slew limit')):
+        if argv:
+            argv = ['--key-file', key] + argv
+        assert main(['--port', '0'] + argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and why in err, (argv, err)
+    os.chmod(key, 0o644)
+    assert main(['--port', '0', '--key-file', key]) == 2
+    assert 'group or others may access it' in capsys.readouterr().err
 
 
 def test_bad_datagrams_are_counted_and_the_emulator_keeps_going():
     emu, th = _emulator()
     try:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        for junk in (b'', b'PFRB', b'x' * 100, P.encode(P.Command(seq=1, t_ns=0, answers=0,
-                                                                  ao=(0.0,)))[:-1] + b'\x00'):
+        good = P.encode(P.Command(seq=1, t_ns=0, answers=0, ao=(0.0,)), KEY, P.HOST)
+        for junk in (b'', b'PFRB', b'x' * 100, good[:-1] + bytes([good[-1] ^ 1])):
             s.sendto(junk, ('127.0.0.1', emu.port))
         host = _Host(emu.port, ao=lambda k: 0.5)
         host.run(20)
     finally:
         _stop(emu, th)
-    assert emu.counts['bad_packets'] == 4
+    assert emu.counts['bad_packets'] == 3 and emu.counts['auth_failures'] == 1
     assert len(host.samples) == 20
     assert np.all(np.diff([x.seq for x in host.samples]) == 1)

@@ -108,6 +108,14 @@ def _stop(proc, timeout=10.0):
         proc.wait()
 
 
+def _key_file(tmp_path):
+    """The key the test's target and bridge share (protocol version 2), made once."""
+    path = tmp_path / 'bridge.key'
+    if not path.exists():
+        P.write_key_file(path)
+    return path
+
+
 class Target:
     """The emulator as a plain (non-ROS) process; the port is read from its first line."""
 
@@ -115,7 +123,7 @@ class Target:
         self.stats_path = tmp_path / f'{name}_stats.json'
         cmd = [sys.executable, '-m', 'piezo_flapper_ros.bridge.target', '--port', str(port),
                '--rate', str(RATE), '--internal-rate', str(INTERNAL_RATE_HZ),
-               '--stats', str(self.stats_path), *args]
+               '--stats', str(self.stats_path), '--key-file', str(_key_file(tmp_path)), *args]
         self.proc = _popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         ready, _, _ = select.select([self.proc.stdout], [], [], 30.0)
         line = self.proc.stdout.readline() if ready else ''
@@ -147,6 +155,7 @@ class Bridge:
     """hardware_bridge as its own process, parameters from a YAML file."""
 
     def __init__(self, tmp_path, params, name='hardware_bridge', log=True):
+        params = {'key_file': str(_key_file(tmp_path)), **params}
         pfile = tmp_path / f'{name}.yaml'
         with open(pfile, 'w') as f:
             yaml.safe_dump({f'/{name}': {'ros__parameters': params}}, f)
@@ -1084,7 +1093,8 @@ def test_target_emulator_node_speaks_the_protocol_and_takes_live_fault_rates(tmp
     port = _free_port()
     pfile = tmp_path / 'te.yaml'
     with open(pfile, 'w') as f:
-        yaml.safe_dump({'/target_emulator': {'ros__parameters': {'port': port}}}, f)
+        yaml.safe_dump({'/target_emulator': {'ros__parameters': {
+            'port': port, 'key_file': str(_key_file(tmp_path))}}}, f)
     proc = _popen([sys.executable, '-m', 'piezo_flapper_ros.nodes.target_emulator',
                    '--ros-args', '--params-file', str(pfile)],
                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -1092,6 +1102,7 @@ def test_target_emulator_node_speaks_the_protocol_and_takes_live_fault_rates(tmp
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(('127.0.0.1', 0))
     sock.settimeout(0.2)
+    host = P.HostEnd(P.load_key(_key_file(tmp_path)))
     try:
         assert client.spin_until(
             lambda: ('target_emulator', '/') in client.node.get_node_names_and_namespaces(),
@@ -1105,10 +1116,10 @@ def test_target_emulator_node_speaks_the_protocol_and_takes_live_fault_rates(tmp
         samples = []
         deadline = time.monotonic() + 30.0
         while len(samples) < 200 and time.monotonic() < deadline:
-            sock.sendto(P.encode(P.Heartbeat(seq=0, t_ns=0, state=P.STATE_RUN,
-                                             rate_hz=RATE)), ('127.0.0.1', port))
+            sock.sendto(host.seal(P.Heartbeat(seq=0, t_ns=0, state=P.STATE_RUN,
+                                              rate_hz=RATE)), ('127.0.0.1', port))
             try:
-                pkt = P.decode(sock.recv(2048))
+                pkt = host.open(sock.recv(2048))
             except socket.timeout:
                 continue
             if isinstance(pkt, P.Sample):
@@ -1122,6 +1133,7 @@ def test_target_emulator_node_speaks_the_protocol_and_takes_live_fault_rates(tmp
         _stop(proc)
     # Without --ros-args it is the plain command line, no ROS.
     r = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.nodes.target_emulator',
-                        '--port', '0', '--duration', '0.2'], env=_env(), capture_output=True,
+                        '--port', '0', '--duration', '0.2', '--key-file',
+                        str(_key_file(tmp_path))], env=_env(), capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and 'listening on' in r.stdout

@@ -1,31 +1,42 @@
-"""The bridge ↔ real-time target wire protocol, version 1 (docs/protocol.md).
+"""The bridge ↔ real-time target wire protocol, version 2 (docs/protocol.md).
 
-Every datagram is one packet: a 24-byte header, a payload whose layout depends on the
-type, and a CRC-32 of everything before it. Little-endian throughout. Channel values
-are float64 in the engineering units of the I/O modules (volts at the NI 9264 / NI 9239
-terminals); `Scaling` turns them into the SI units the ROS side uses. No rclpy here:
-the target emulator and the tests use this module on its own.
+Every datagram is one packet: a 40-byte header, a payload whose layout depends on the
+type, and an HMAC-SHA256 tag of everything before it, under a key both ends read from a
+file (one subkey per direction, so a packet cannot be reflected back to its sender).
+Little-endian throughout. Channel values are float64 in the engineering units of the I/O
+modules (volts at the NI 9264 / NI 9239 terminals); `Scaling` turns them into the SI
+units the ROS side uses. HostEnd and TargetEnd hold each end's session, replay window and
+peer binding, without I/O. No rclpy here: the target emulator and the tests use this
+module on its own.
 """
 
 from dataclasses import dataclass
+import hmac
 import math
+import os
+import secrets
+import stat
 import struct
-import zlib
 
 from ..core import thesis
 
 MAGIC = b'PFRB'
-VERSION = 1
+VERSION = 2
 
 COMMAND = 1     # host -> target: the AO values answering one sample
 SAMPLE = 2      # target -> host: one tick's AI values and the AO it applied
 HEARTBEAT = 3   # both ways: liveness, state, rate, counters
+
+# Senders: each direction has its own subkey of the shared key.
+HOST = 0
+TARGET = 1
 
 # Header flags.
 FLAG_STREAM_START = 0x0001   # SAMPLE: first sample of a stream (a new epoch for stamps)
 FLAG_LATE = 0x0002           # SAMPLE: no command answered the previous sample in time: held
 FLAG_TARGET_SAFE = 0x0004    # SAMPLE/HEARTBEAT: the target's own watchdog holds safe_voltage
 FLAG_OVERRUN = 0x0008        # SAMPLE: the target skipped ticks just before this one
+FLAG_SLEW_LIMITED = 0x0010   # SAMPLE: the target's own slew limit held the AO short of it
 
 # Heartbeat states.
 STATE_IDLE = 0        # host: do not stream; target: not streaming
@@ -34,31 +45,126 @@ STATE_SAFE = 2        # target: host lost, AO at safe_voltage
 
 NO_SEQ = 0xFFFFFFFF   # SAMPLE.applied_answers when no command has been applied yet
 
-# AI channel order of SAMPLE in version 1 (NI 9239 ai0..ai2) and AO order (NI 9264 ao0).
+# AI channel order of SAMPLE (NI 9239 ai0..ai2) and AO order (NI 9264 ao0).
 AI_CHANNELS = ('laser', 'strain_gauge', 'amplifier_monitor')
 AO_CHANNELS = ('amplifier_input',)
 
-# Target counters carried by HEARTBEAT, in this order (version 1).
+# What each end refuses before a packet reaches its logic, counted by these names.
+HOST_REFUSALS = ('bad_packets', 'auth_failures', 'version_refused', 'non_finite_packets',
+                 'foreign_packets', 'retired_sessions', 'replayed_packets')
+TARGET_REFUSALS = ('bad_packets', 'auth_failures', 'version_refused', 'non_finite_packets',
+                   'unbound_packets', 'session_busy', 'wrong_peer', 'replayed_packets')
+
+# Target counters carried by HEARTBEAT, in this order (version 2).
 TARGET_COUNTERS = ('ticks', 'streamed', 'on_time', 'late', 'overruns', 'bad_packets',
                    'commands', 'commands_lost', 'commands_duplicated', 'commands_reordered',
                    'commands_too_late', 'injected_drop', 'injected_duplicate',
-                   'injected_reorder', 'injected_command_drop', 'safe_events')
+                   'injected_reorder', 'injected_command_drop', 'safe_events',
+                   'auth_failures', 'version_refused', 'non_finite_packets',
+                   'unbound_packets', 'session_busy', 'wrong_peer', 'replayed_packets',
+                   'sessions', 'commands_refused', 'slew_limited', 'ao_clamped',
+                   'tick_errors')
 
-_HEADER = struct.Struct('<4sBBHIIQ')        # magic, version, type, flags, session, seq, t_ns
+# magic, version, type, flags, session, peer, seq, 4 pad, counter, t_ns
+_HEADER = struct.Struct('<4sBBHIII4xQQ')
 _COMMAND = struct.Struct('<IB3x')           # answers, n_ao
 _SAMPLE = struct.Struct('<IIBB2x')          # applied_answers, latency_ns, n_ai, n_ao
-_HEARTBEAT = struct.Struct('<Bxxxd H2x')    # state, rate_hz, n_counters
-_CRC = struct.Struct('<I')
+_HEARTBEAT = struct.Struct('<BxxxdIH2x')    # state, rate_hz, challenge, n_counters
 HEADER_SIZE = _HEADER.size
+TAG_SIZE = 32
 MAX_CHANNELS = 16
+
+# The shared key: at least 256 bits of secret (64 hex digits from `secrets.token_hex(32)`),
+# at most a page, in a file only its owner may read (docs/protocol.md, "Key handling").
+KEY_MIN_BYTES = 32
+KEY_MAX_BYTES = 4096
 
 
 class ProtocolError(ValueError):
     """A datagram that is not a valid packet of this protocol version."""
 
 
-class CrcError(ProtocolError):
-    """The CRC-32 trailer does not match the bytes (a corrupted datagram)."""
+class VersionError(ProtocolError):
+    """A packet of another protocol version (version 1 has no authentication)."""
+
+
+class AuthError(ProtocolError):
+    """The tag does not match: not sent by a holder of the key, or altered on the way."""
+
+
+class ValueRefused(ProtocolError):
+    """An authentic packet carrying a non-finite channel value or rate."""
+
+
+class KeyFileError(ValueError):
+    """The key file cannot be used (said in one line)."""
+
+
+class LinkKey:
+    """The shared secret, as one HMAC-SHA256 subkey per direction; never printed."""
+
+    def __init__(self, secret):
+        secret = bytes(secret)
+        if len(secret) < KEY_MIN_BYTES:
+            raise KeyFileError(f'a key needs at least {KEY_MIN_BYTES} bytes, got {len(secret)}')
+        self._sub = (hmac.digest(secret, b'PFRB v2 host to target', 'sha256'),
+                     hmac.digest(secret, b'PFRB v2 target to host', 'sha256'))
+
+    def tag(self, body, sender):
+        return hmac.digest(self._sub[sender], body, 'sha256')
+
+    def __repr__(self):
+        return 'LinkKey(<secret>)'
+
+    @classmethod
+    def generate(cls):
+        """Return a fresh random key (as `secrets.token_hex(32)`, which the docs use)."""
+        return cls(secrets.token_hex(32).encode())
+
+
+def load_key(path):
+    """Read the shared key from `path`; raise KeyFileError saying why it is unusable.
+
+    Refused: no path, a file that is missing, unreadable, not a regular file (a FIFO or
+    device would block or never end), readable or writable by group or others, shorter
+    than KEY_MIN_BYTES or longer than KEY_MAX_BYTES after stripping surrounding
+    whitespace. The checks run on the opened descriptor, so the file cannot be swapped
+    between them.
+    """
+    if not path:
+        raise KeyFileError('no key file given: the link to the target needs a shared key '
+                           '(docs/protocol.md, "Key handling")')
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, 'O_CLOEXEC', 0))
+    except OSError as e:
+        raise KeyFileError(f'key file {path}: {e.strerror}') from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise KeyFileError(f'key file {path} is not a regular file')
+        if st.st_mode & 0o077:
+            raise KeyFileError(f'key file {path} has mode {stat.S_IMODE(st.st_mode):04o}: '
+                               'group or others may access it (chmod 600)')
+        if st.st_size > KEY_MAX_BYTES:
+            raise KeyFileError(f'key file {path} is longer than {KEY_MAX_BYTES} bytes')
+        secret = os.read(fd, KEY_MAX_BYTES + 1).strip()
+    except OSError as e:
+        raise KeyFileError(f'key file {path}: {e.strerror}') from None
+    finally:
+        os.close(fd)
+    if len(secret) < KEY_MIN_BYTES:
+        raise KeyFileError(f'key file {path} holds {len(secret)} bytes, fewer than the '
+                           f'{KEY_MIN_BYTES} a key needs')
+    return LinkKey(secret)
+
+
+def write_key_file(path):
+    """Create `path` (mode 0600, must not exist) holding a fresh key; return the key."""
+    text = secrets.token_hex(32).encode()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, 'wb') as f:
+        f.write(text + b'\n')
+    return LinkKey(text)
 
 
 @dataclass
@@ -71,6 +177,8 @@ class Command:
     ao: tuple
     session: int = 0
     flags: int = 0
+    peer: int = 0         # the target's challenge this packet answers
+    counter: int = 0      # the sender's packet count in its session (replay window)
 
 
 @dataclass
@@ -90,11 +198,13 @@ class Sample:
     latency_ns: int = 0
     session: int = 0
     flags: int = 0
+    peer: int = 0         # the host session it is for
+    counter: int = 0
 
 
 @dataclass
 class Heartbeat:
-    """Either way: the sender's state, loop rate and (from the target) its counters."""
+    """Either way: the sender's state, loop rate, challenge and (from the target) counters."""
 
     seq: int
     t_ns: int
@@ -103,6 +213,9 @@ class Heartbeat:
     counters: tuple = ()
     session: int = 0
     flags: int = 0
+    peer: int = 0
+    counter: int = 0
+    challenge: int = 0    # target: what the host's packets must carry as `peer`
 
     def counter_dict(self):
         """Name the target's counters (TARGET_COUNTERS); extra ones are ignored."""
@@ -120,49 +233,61 @@ def _values(values, what):
     return values
 
 
-def _seal(kind, packet, payload):
+def _seal(kind, packet, payload, key, sender):
     head = _HEADER.pack(MAGIC, VERSION, kind, packet.flags & 0xFFFF, _u32(packet.session),
-                        _u32(packet.seq), int(packet.t_ns) & 0xFFFFFFFFFFFFFFFF)
+                        _u32(packet.peer), _u32(packet.seq),
+                        int(packet.counter) & 0xFFFFFFFFFFFFFFFF,
+                        int(packet.t_ns) & 0xFFFFFFFFFFFFFFFF)
     body = head + payload
-    return body + _CRC.pack(zlib.crc32(body))
+    return body + key.tag(body, sender)
 
 
-def encode(packet):
-    """Serialise a Command, Sample or Heartbeat into one datagram."""
+def encode(packet, key, sender):
+    """Serialise a Command, Sample or Heartbeat into one datagram tagged as `sender`'s.
+
+    The fields are sent as given (the ends' seal() fills session, peer and counter);
+    a non-finite value is encoded too: refusing it is the receiver's job.
+    """
     if isinstance(packet, Command):
         ao = _values(packet.ao, 'ao')
         payload = _COMMAND.pack(_u32(packet.answers), len(ao)) + struct.pack(f'<{len(ao)}d', *ao)
-        return _seal(COMMAND, packet, payload)
+        return _seal(COMMAND, packet, payload, key, sender)
     if isinstance(packet, Sample):
         ai = _values(packet.ai, 'ai')
         ao = _values(packet.ao, 'ao')
         latency = min(max(int(packet.latency_ns), 0), 0xFFFFFFFF)
         payload = (_SAMPLE.pack(_u32(packet.applied_answers), latency, len(ai), len(ao))
                    + struct.pack(f'<{len(ai) + len(ao)}d', *ai, *ao))
-        return _seal(SAMPLE, packet, payload)
+        return _seal(SAMPLE, packet, payload, key, sender)
     if isinstance(packet, Heartbeat):
         counters = tuple(_u32(c) for c in packet.counters)
-        payload = (_HEARTBEAT.pack(packet.state & 0xFF, float(packet.rate_hz), len(counters))
+        payload = (_HEARTBEAT.pack(packet.state & 0xFF, float(packet.rate_hz),
+                                   _u32(packet.challenge), len(counters))
                    + struct.pack(f'<{len(counters)}I', *counters))
-        return _seal(HEARTBEAT, packet, payload)
+        return _seal(HEARTBEAT, packet, payload, key, sender)
     raise TypeError(f'cannot encode {type(packet).__name__}')
 
 
-def decode(data):
-    """Parse one datagram; raise ProtocolError (CrcError for a bad checksum)."""
+def decode(data, key, sender):
+    """Parse one datagram said to come from `sender`; raise ProtocolError if it is not one.
+
+    VersionError for another version (checked before the tag: version 1 has none),
+    AuthError for a tag that does not match, ValueRefused for a non-finite value.
+    """
     data = bytes(data)
-    if len(data) < HEADER_SIZE + _CRC.size:
-        raise ProtocolError(f'datagram of {len(data)} bytes is shorter than a header')
-    body, (crc,) = data[:-_CRC.size], _CRC.unpack(data[-_CRC.size:])
-    magic, version, kind, flags, session, seq, t_ns = _HEADER.unpack_from(body)
-    if magic != MAGIC:
-        raise ProtocolError(f'bad magic {magic!r}')
-    if zlib.crc32(body) != crc:
-        raise CrcError('CRC-32 mismatch')
-    if version != VERSION:
-        raise ProtocolError(f'protocol version {version}, this end speaks {VERSION}')
+    if len(data) < 6 or data[:4] != MAGIC:
+        raise ProtocolError('not a packet of this protocol (bad magic or too short)')
+    if data[4] != VERSION:
+        raise VersionError(f'protocol version {data[4]} refused, this end speaks {VERSION}')
+    if len(data) < HEADER_SIZE + TAG_SIZE:
+        raise ProtocolError(f'datagram of {len(data)} bytes is shorter than header and tag')
+    body, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
+    if not hmac.compare_digest(key.tag(body, sender), tag):
+        raise AuthError('authentication tag mismatch')
+    _, _, kind, flags, session, peer, seq, counter, t_ns = _HEADER.unpack_from(body)
     rest = body[HEADER_SIZE:]
-    common = dict(seq=seq, t_ns=t_ns, session=session, flags=flags)
+    common = dict(seq=seq, t_ns=t_ns, session=session, flags=flags, peer=peer,
+                  counter=counter)
     try:
         if kind == COMMAND:
             answers, n_ao = _COMMAND.unpack_from(rest)
@@ -174,11 +299,14 @@ def decode(data):
             return Sample(ai=values[:n_ai], ao=values[n_ai:], applied_answers=applied,
                           latency_ns=latency, **common)
         if kind == HEARTBEAT:
-            state, rate, n = _HEARTBEAT.unpack_from(rest)
-            counters = struct.unpack_from(f'<{n}I', rest, _HEARTBEAT.size)
+            state, rate, challenge, n = _HEARTBEAT.unpack_from(rest)
             if len(rest) != _HEARTBEAT.size + 4 * n:
                 raise ProtocolError('heartbeat length does not match its counter count')
-            return Heartbeat(state=state, rate_hz=rate, counters=counters, **common)
+            if not math.isfinite(rate):
+                raise ValueRefused('non-finite rate in a heartbeat')
+            counters = struct.unpack_from(f'<{n}I', rest, _HEARTBEAT.size)
+            return Heartbeat(state=state, rate_hz=rate, counters=counters,
+                             challenge=challenge, **common)
     except struct.error as e:
         raise ProtocolError(f'truncated packet of type {kind}: {e}') from None
     raise ProtocolError(f'unknown packet type {kind}')
@@ -189,7 +317,176 @@ def _floats(buf, offset, n):
         raise ProtocolError(f'{n} channels is more than a packet may carry')
     if len(buf) != offset + 8 * n:
         raise ProtocolError('payload length does not match its channel count')
-    return struct.unpack_from(f'<{n}d', buf, offset)
+    values = struct.unpack_from(f'<{n}d', buf, offset)
+    if not all(math.isfinite(v) for v in values):
+        raise ValueRefused('non-finite channel value')
+    return values
+
+
+def _nonzero_u32():
+    return secrets.randbelow(0xFFFFFFFF) + 1
+
+
+class ReplayWindow:
+    """Accept each packet counter of one session once, and none `size` or more behind.
+
+    Counters start at 1 and grow by one per packet sent; a packet the network reordered
+    within the window is still accepted once (the sample sequence tracker counts it).
+    """
+
+    def __init__(self, size=1024):
+        self.size = int(size)
+        self.newest = 0
+        self._mask = 0      # bit i: counter newest - i has been accepted
+
+    def accept(self, counter):
+        if counter <= 0:
+            return False
+        if counter > self.newest:
+            shift = counter - self.newest
+            self._mask = ((self._mask << shift) | 1) & ((1 << self.size) - 1) \
+                if shift < self.size else 1
+            self.newest = counter
+            return True
+        back = self.newest - counter
+        if back >= self.size or self._mask >> back & 1:
+            return False
+        self._mask |= 1 << back
+        return True
+
+
+def _screen(key, data, sender, counts):
+    try:
+        return decode(data, key, sender)
+    except VersionError:
+        counts['version_refused'] += 1
+    except AuthError:
+        counts['auth_failures'] += 1
+    except ValueRefused:
+        counts['non_finite_packets'] += 1
+    except ProtocolError:
+        counts['bad_packets'] += 1
+    return None
+
+
+class HostEnd:
+    """The bridge's end of the link, without I/O: seals what it sends, screens what it gets.
+
+    A target packet is accepted when its tag is the target's, it is for this host session
+    (`peer`), its target session is the current one or a new one never seen before (a
+    restarted target; the sessions it replaced are refused from then on), and its
+    counter is new in that session's replay window. Every refusal is counted by reason.
+    """
+
+    def __init__(self, key, session=None):
+        self.key = key
+        self.session = session or _nonzero_u32()
+        self.counter = 0
+        self.challenge = 0          # the target's newest, carried as `peer`
+        self.target_session = None
+        self.window = None
+        self.retired = set()
+        self.counts = dict.fromkeys(HOST_REFUSALS, 0)
+
+    def seal(self, packet):
+        self.counter += 1
+        packet.session, packet.peer, packet.counter = self.session, self.challenge, self.counter
+        return encode(packet, self.key, HOST)
+
+    def open(self, data):
+        """Return the packet if it is accepted, else None (counted)."""
+        pkt = _screen(self.key, data, TARGET, self.counts)
+        if pkt is None:
+            return None
+        if pkt.peer != self.session:
+            self.counts['foreign_packets'] += 1      # for another (earlier) host session
+            return None
+        if pkt.session != self.target_session:
+            if pkt.session in self.retired:
+                self.counts['retired_sessions'] += 1
+                return None
+            if self.target_session is not None:
+                if len(self.retired) >= 4096:
+                    self.retired.pop()
+                self.retired.add(self.target_session)
+            self.target_session = pkt.session
+            self.window = ReplayWindow()
+        if not self.window.accept(pkt.counter):
+            self.counts['replayed_packets'] += 1
+            return None
+        if isinstance(pkt, Heartbeat):
+            self.challenge = pkt.challenge
+        return pkt
+
+
+class TargetEnd:
+    """The target's end of the link, without I/O: one host session at a time.
+
+    A host packet is accepted when its tag is the host's, it carries the target's current
+    challenge as `peer`, it belongs to the bound host session and comes from the address
+    that opened it, and its counter is new in that session's window. The first accepted
+    packet while no session is bound opens one. A packet with a stale challenge is
+    refused, and its sender owed a heartbeat carrying the current one (`challenge_due`),
+    so that a host that holds the key can join. A bound session is released only when
+    its host has been silent for the target's timeout and another one asks (`release`),
+    and a release draws a new challenge: no packet recorded before it is accepted again.
+    """
+
+    def __init__(self, key, session=None):
+        self.key = key
+        self.session = session or _nonzero_u32()
+        self.counter = 0
+        self.challenge = _nonzero_u32()
+        self.host = None            # (address, port) that opened the bound session
+        self.host_session = None
+        self.window = None
+        self.challenge_due = None   # (address, host session) owed the current challenge
+        self.counts = dict.fromkeys(TARGET_REFUSALS, 0)
+        self.counts['sessions'] = 0
+
+    def seal(self, packet, peer=None):
+        self.counter += 1
+        packet.session, packet.counter = self.session, self.counter
+        packet.peer = self.host_session if peer is None else peer
+        packet.peer = packet.peer or 0
+        if isinstance(packet, Heartbeat):
+            packet.challenge = self.challenge
+        return encode(packet, self.key, TARGET)
+
+    def release(self):
+        self.host = self.host_session = self.window = None
+        self.challenge = _nonzero_u32()
+
+    def open(self, data, addr, host_silent=False):
+        """Return the packet if accepted, else None (counted).
+
+        host_silent: the bound host has said nothing for the target's timeout, so a new
+        session may take its place.
+        """
+        pkt = _screen(self.key, data, HOST, self.counts)
+        if pkt is None:
+            return None
+        if self.host_session is not None and pkt.session != self.host_session \
+                and host_silent and pkt.peer == self.challenge:
+            self.release()      # its packet now carries a stale challenge: it asks again
+        if pkt.peer != self.challenge:
+            self.counts['unbound_packets'] += 1
+            self.challenge_due = (addr, pkt.session)
+            return None
+        if self.host_session is None:
+            self.host_session, self.host = pkt.session, addr
+            self.window = ReplayWindow()
+            self.counts['sessions'] += 1
+        elif pkt.session != self.host_session:
+            self.counts['session_busy'] += 1
+            return None
+        elif addr != self.host:
+            self.counts['wrong_peer'] += 1
+            return None
+        if not self.window.accept(pkt.counter):
+            self.counts['replayed_packets'] += 1
+            return None
+        return pkt
 
 
 def seq_diff(a, b):

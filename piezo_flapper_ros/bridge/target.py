@@ -7,7 +7,13 @@ plant one period, samples the AI channels and sends them to the host. Its own wa
 drives AO to safe_voltage when the host goes silent. Faults can be injected on its side,
 seeded: dropped, duplicated and reordered samples and dropped commands. No ROS here:
 
-    python -m piezo_flapper_ros.bridge.target --port 15230 --rate 1000 --drop 0.01
+    python -m piezo_flapper_ros.bridge.target --key-file bridge.key --port 15230 --rate 1000
+
+It is the last line of defence before the amplifier, whatever reaches its port: only
+packets the bound host sealed with the shared key are heard (protocol.TargetEnd), a
+command outside [v_min, v_max] or non-finite is refused, the AO never moves faster than
+its own slew limit, and an error in a tick is counted and the AO made safe, never the
+end of the loop (docs/protocol.md, "Threat model").
 
 The plant is not stepped before the host first asks for samples (the stack is at rest
 at 0 V, so nothing physical is lost), which makes a seeded run draw the same sensor noise
@@ -17,6 +23,7 @@ from its first sample on as plant_simulator does.
 import argparse
 from dataclasses import dataclass, field
 import json
+import math
 import os
 import random
 import select
@@ -27,6 +34,7 @@ import threading
 import time
 
 from . import protocol as P
+from ..core import thesis
 from ..core.plant import Plant, PlantParams
 
 
@@ -75,9 +83,26 @@ class TargetConfig:
     scaling: P.Scaling = field(default_factory=P.Scaling)
     faults: FaultInjection = field(default_factory=FaultInjection)
     record_ticks: bool = False        # keep per-tick (seq, on time, latency) for analysis
+    key: P.LinkKey = None             # the shared key (protocol.load_key); required
+    # The target's own window and slew limit, at the piezo (V, V/s): the amplifier's
+    # -20...+150 V (Section 3.6) and the bridge's default slew limit.
+    v_min: float = thesis.AMP_OUTPUT_MIN_V
+    v_max: float = thesis.AMP_OUTPUT_MAX_V
+    slew_v_per_s: float = 1.0e5
 
     def problems(self):
         out = list(self.scaling.problems()) + list(self.faults.problems())
+        if not isinstance(self.key, P.LinkKey):
+            out.append('no shared key (key file) given')
+        if not (thesis.AMP_OUTPUT_MIN_V <= self.v_min < self.v_max
+                <= thesis.AMP_OUTPUT_MAX_V):
+            out.append(f'v_min < v_max must lie in [{thesis.AMP_OUTPUT_MIN_V:g}, '
+                       f'{thesis.AMP_OUTPUT_MAX_V:g}] V, got {self.v_min} and {self.v_max}')
+        elif not self.v_min <= self.safe_voltage <= self.v_max:
+            out.append(f'safe_voltage {self.safe_voltage} V must lie in [v_min, v_max]')
+        if not 1.0 <= self.slew_v_per_s <= thesis.AMP_SLEW_V_PER_S:
+            out.append(f'slew limit must be in [1, {thesis.AMP_SLEW_V_PER_S:g}] V/s, got '
+                       f'{self.slew_v_per_s}')
         if not 1.0 <= self.rate_hz <= 1e5:
             out.append(f'rate_hz must be in [1, 1e5] Hz, got {self.rate_hz}')
         if not 0 <= self.port <= 65535:
@@ -103,7 +128,17 @@ class TargetEmulator:
         self.scaling = self.config.scaling
         self.period_ns = int(round(1e9 / self.config.rate_hz))
         self.dt = self.period_ns * 1e-9
-        self.session = random.SystemRandom().getrandbits(32)
+        self.link = P.TargetEnd(self.config.key)
+        self.session = self.link.session
+        sc = self.scaling
+        self.ao_min = sc.ao_from_piezo(self.config.v_min)
+        self.ao_max = sc.ao_from_piezo(self.config.v_max)
+        self.safe_ao = min(max(sc.ao_from_piezo(self.config.safe_voltage), self.ao_min),
+                           self.ao_max)
+        # 1e-9 relative slack: the bridge slew-limits in piezo volts, the round trip to
+        # AO volts must not make its steps look a rounding error too long.
+        self.ao_room = self.config.slew_v_per_s / sc.amp_gain * self.dt * (1.0 + 1e-9)
+        self._last_challenge_ns = None
         self.lock = threading.Lock()      # plant parameters and fault settings set live
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
@@ -119,15 +154,15 @@ class TargetEmulator:
 
     def _reset_state(self):
         self.counts = {name: 0 for name in P.TARGET_COUNTERS}
+        self.link.counts = self.counts      # its refusals are the target's counters
         self.commands = P.SequenceTracker()
-        self.host = None
         self.last_host_ns = None
         self.host_state = P.STATE_IDLE
         self.streaming = False
         self.safe = False
         self.stepping = False            # the plant is frozen until the first stream
         self.seq = 0                     # index of the next tick's sample
-        self.ao = self.scaling.ao_from_piezo(0.0)
+        self.ao = min(max(self.scaling.ao_from_piezo(0.0), self.ao_min), self.ao_max)
         self.applied_answers = P.NO_SEQ
         self.pending = {}                # answers -> (ao, received ns)
         self.sent_ns = {}                # sample seq -> send time, for latencies
@@ -159,7 +194,7 @@ class TargetEmulator:
             if end is not None and now >= end:
                 break
             if now >= next_tick:
-                self._tick(now, overrun=skipped)
+                self._guarded(self._tick, now, overrun=skipped)
                 skipped = False
                 next_tick += self.period_ns
                 if next_tick <= now:
@@ -172,7 +207,7 @@ class TargetEmulator:
                     skipped = True
                 continue
             if now >= next_hb:
-                self._heartbeat(now)
+                self._guarded(self._heartbeat, now)
                 next_hb = now + int(self.config.heartbeat_period_s * 1e9)
             wait = (min(next_tick, next_hb) - now) * 1e-9
             try:
@@ -184,6 +219,25 @@ class TargetEmulator:
         self._flush_held()
         return dict(self.counts)
 
+    def _guarded(self, step, *args, **kw):
+        """Run one step of the loop; an error in it is counted and makes the AO safe.
+
+        Whatever a packet or a bug does, the loop goes on: the stack is driven to
+        safe_voltage (in one step: the state that made the error is not trusted) and
+        the watchdog and the next ticks still run.
+        """
+        try:
+            step(*args, **kw)
+        except Exception:   # noqa: BLE001 - the loop must outlive any single tick
+            self.counts['tick_errors'] += 1
+            try:
+                self._end_stream()
+            except Exception:   # noqa: BLE001
+                pass
+            self.ao = self.safe_ao
+            if step == self._tick:
+                self.seq = (self.seq + 1) & 0xFFFFFFFF
+
     # -- receiving --------------------------------------------------------------------
     def _drain(self):
         while True:
@@ -194,21 +248,47 @@ class TargetEmulator:
             except OSError:
                 # ICMP port unreachable from a host that went away: nothing to read.
                 return
-            try:
-                pkt = P.decode(data)
-            except P.ProtocolError:
-                self.counts['bad_packets'] += 1
-                continue
-            now = time.monotonic_ns()
-            if isinstance(pkt, P.Command):
-                self._on_command(pkt, addr, now)
-            elif isinstance(pkt, P.Heartbeat):
-                self._on_host_heartbeat(pkt, addr, now)
-            else:
-                self.counts['bad_packets'] += 1
+            self._guarded(self._on_datagram, data, addr)
+
+    def _on_datagram(self, data, addr):
+        now = time.monotonic_ns()
+        silent = self.last_host_ns is None or \
+            now - self.last_host_ns > self.config.host_timeout_s * 1e9
+        before = self.link.host_session
+        pkt = self.link.open(data, addr, host_silent=silent)
+        if self.link.host_session != before:
+            # A new host session: its own sequence numbers, no state of the last one.
+            self.commands.reset()
+            self.pending.clear()
+            if self.streaming:
+                self._end_stream()
+        if self.link.challenge_due is not None:
+            self._send_challenge(now)
+        if pkt is None:
+            return
+        if isinstance(pkt, P.Command):
+            self._on_command(pkt, addr, now)
+        elif isinstance(pkt, P.Heartbeat):
+            self._on_host_heartbeat(pkt, addr, now)
+        else:
+            self.counts['bad_packets'] += 1
+
+    def _send_challenge(self, now):
+        # At most one every 5 ms: a flood of replayed packets gets no flood back.
+        addr, session = self.link.challenge_due
+        self.link.challenge_due = None
+        if self._last_challenge_ns is not None and now - self._last_challenge_ns < 5_000_000:
+            return
+        self._last_challenge_ns = now
+        hb = P.Heartbeat(seq=self.hb_seq, t_ns=now, state=self._state(),
+                         rate_hz=self.config.rate_hz, flags=self._safe_flag())
+        self.hb_seq += 1
+        try:
+            self.sock.sendto(self.link.seal(hb, peer=session), addr)
+        except OSError:
+            pass
 
     def _heard_host(self, addr, now):
-        self.host = addr
         self.last_host_ns = now
         if self.safe:
             self.safe = False
@@ -238,6 +318,11 @@ class TargetEmulator:
         self._copy_command_counts()
         if verdict in ('duplicate', 'stale') or not cmd.ao:
             return
+        ao = float(cmd.ao[0])
+        if not (math.isfinite(ao) and self.ao_min <= ao <= self.ao_max):
+            # Never clamped into range: a value out of it says the sender is wrong.
+            self.counts['commands_refused'] += 1
+            return
         # A command older than the one in force, or answering a sample that has left the
         # window by now, can never be applied.
         if (self.applied_answers != P.NO_SEQ
@@ -245,7 +330,7 @@ class TargetEmulator:
                 or P.seq_diff(cmd.answers, self.seq - 1) <= -self.config.command_window:
             self.counts['commands_too_late'] += 1
             return
-        self.pending[cmd.answers] = (float(cmd.ao[0]), now)
+        self.pending[cmd.answers] = (ao, now)
         if self.config.record_ticks:
             sent = self.sent_ns.get(cmd.answers)
             if sent is not None:
@@ -278,7 +363,8 @@ class TargetEmulator:
             if ready:
                 a = max(ready, key=lambda x: P.seq_diff(x, k - 1))
                 ao, rx = self.pending[a]
-                self.ao = ao
+                if not self._drive_to(ao):
+                    flags |= P.FLAG_SLEW_LIMITED
                 self.applied_answers = a
                 sent = self.sent_ns.get(a)
                 latency = rx - sent if sent is not None else 0
@@ -294,7 +380,7 @@ class TargetEmulator:
                 self.counts['late'] += 1
                 flags |= P.FLAG_LATE
         elif self.safe or (not self.streaming and self.stepping):
-            self.ao = self.scaling.ao_from_piezo(cfg.safe_voltage)
+            self._drive_to(self.safe_ao)
         if self.safe:
             flags |= P.FLAG_TARGET_SAFE
         first = self.stream_start and not self.stepping
@@ -317,18 +403,32 @@ class TargetEmulator:
                 self.ticks.append((k, now, int(on_time), self.applied_answers, self.ao))
         self.seq = (k + 1) & 0xFFFFFFFF
 
+    def _drive_to(self, ao):
+        """Move the AO to `ao`, at most its slew limit a tick, inside its window.
+
+        Returns whether it got there (False: the slew limit or the window held it short).
+        """
+        step = min(max(ao - self.ao, -self.ao_room), self.ao_room)
+        new = self.ao + step if step != ao - self.ao else ao
+        if new != ao:
+            self.counts['slew_limited'] += 1
+        clamped = min(max(new, self.ao_min), self.ao_max)
+        if clamped != new:
+            self.counts['ao_clamped'] += 1
+        self.ao = clamped
+        return clamped == ao
+
     def _end_stream(self):
         self._flush_held()
         self.streaming = False
         self.pending.clear()
-        self.ao = self.scaling.ao_from_piezo(self.config.safe_voltage)
 
     # -- sending ----------------------------------------------------------------------
     def _sendto(self, data):
-        if self.host is None:
+        if self.link.host is None:
             return
         try:
-            self.sock.sendto(data, self.host)
+            self.sock.sendto(data, self.link.host)
         except OSError:
             pass    # a host that went away; its watchdog counts for us
 
@@ -338,7 +438,7 @@ class TargetEmulator:
         if len(self.sent_ns) > 256:
             floor = sample.seq - 128
             self.sent_ns = {s: t for s, t in self.sent_ns.items() if s > floor}
-        data = P.encode(sample)
+        data = self.link.seal(sample)
         with self.lock:
             f = self.config.faults
             r = self._rng.random() if (f.drop or f.duplicate or f.reorder) else 1.0
@@ -352,8 +452,10 @@ class TargetEmulator:
             return
         self._sendto(data)
         if r < dup:
+            # The target sends the sample twice (sealed anew): the same datagram twice
+            # would be a replay, refused before the bridge's sequence accounting.
             self.counts['injected_duplicate'] += 1
-            self._sendto(data)
+            self._sendto(self.link.seal(sample))
         self.last_sent_seq = sample.seq
         self._flush_held()
 
@@ -368,13 +470,21 @@ class TargetEmulator:
         self._sendto(data)
         self.last_sent_seq = seq if self.last_sent_seq is None else self.last_sent_seq
 
+    def _state(self):
+        return P.STATE_SAFE if self.safe else (P.STATE_RUN if self.streaming else P.STATE_IDLE)
+
+    def _safe_flag(self):
+        return P.FLAG_TARGET_SAFE if self.safe else 0
+
     def _heartbeat(self, now):
-        state = P.STATE_SAFE if self.safe else (P.STATE_RUN if self.streaming else P.STATE_IDLE)
-        hb = P.Heartbeat(seq=self.hb_seq, t_ns=now, state=state, rate_hz=self.config.rate_hz,
+        if self.link.host is None:
+            return
+        hb = P.Heartbeat(seq=self.hb_seq, t_ns=now, state=self._state(),
+                         rate_hz=self.config.rate_hz,
                          counters=tuple(self.counts[n] for n in P.TARGET_COUNTERS),
-                         session=self.session, flags=P.FLAG_TARGET_SAFE if self.safe else 0)
+                         flags=self._safe_flag())
         self.hb_seq += 1
-        self._sendto(P.encode(hb))
+        self._sendto(self.link.seal(hb))
 
     # -- live settings ----------------------------------------------------------------
     def set_plant_params(self, params):
@@ -413,6 +523,9 @@ def build_parser():
         prog='target_emulator',
         description='Emulated real-time target (plant model) speaking the bridge protocol '
                     'over UDP (docs/protocol.md).')
+    p.add_argument('--key-file', default='',
+                   help='file holding the key shared with the bridge (required; mode 0600, '
+                        'at least 32 bytes; docs/protocol.md, "Key handling")')
     p.add_argument('--host', default='127.0.0.1', help='address to bind (default 127.0.0.1)')
     p.add_argument('--port', type=int, default=15230, help='UDP port (0: any free port)')
     p.add_argument('--rate', type=float, default=1000.0, help='loop rate in Hz (default 1000)')
@@ -420,6 +533,12 @@ def build_parser():
                    help='piezo volts applied when the host goes silent')
     p.add_argument('--host-timeout', type=float, default=0.2,
                    help='seconds without a host packet before going safe')
+    p.add_argument('--v-min', type=float, default=thesis.AMP_OUTPUT_MIN_V,
+                   help='lowest piezo volts a command may ask for (default -20: Section 3.6)')
+    p.add_argument('--v-max', type=float, default=thesis.AMP_OUTPUT_MAX_V,
+                   help='highest piezo volts a command may ask for (default 150: Section 3.6)')
+    p.add_argument('--slew-limit', type=float, default=1.0e5,
+                   help="the target's own slew limit, piezo V/s (default 1e5, the bridge's)")
     p.add_argument('--command-window', type=int, default=MAX_COMMAND_WINDOW,
                    help='apply the newest command answering one of the last N samples '
                         f'(default {MAX_COMMAND_WINDOW}: the newest received, as '
@@ -455,7 +574,8 @@ def config_from_args(args):
     cfg = TargetConfig(host=args.host, port=args.port, rate_hz=args.rate,
                        safe_voltage=args.safe_voltage, host_timeout_s=args.host_timeout,
                        command_window=args.command_window, faults=faults,
-                       record_ticks=args.record_ticks)
+                       record_ticks=args.record_ticks, key=P.load_key(args.key_file),
+                       v_min=args.v_min, v_max=args.v_max, slew_v_per_s=args.slew_limit)
     return cfg, replace(PlantParams(), seed=args.seed, internal_rate_hz=args.internal_rate)
 
 

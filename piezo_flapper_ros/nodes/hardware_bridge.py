@@ -10,6 +10,12 @@ The target owns the clock: each sample it sends is stamped epoch + seq × period
 sit on the control grid (the reference generator's one-step lookahead and the controller's
 dt rely on that), and a lost sample leaves a gap of exactly one period.
 
+The link is protocol version 2: every packet carries an HMAC-SHA256 tag under a key read
+from `key_file` (never a parameter itself), a replay window and the peer's session, and
+the socket is connected to the target and bound to the one interface that routes to it,
+so nothing from another address is read (docs/protocol.md, "Threat model"). Each sample
+reports the AO the target holds; one that is not what the bridge sent latches a fault.
+
 Safety is enforced here whatever the controller sends (SafetyGate): the drive is clamped
 to the amplifier's −20…+150 V and to [v_min, v_max], slew-limited, replaced by a ramp to
 safe_voltage when no fresh drive came within command_timeout_s, and an emergency stop
@@ -53,10 +59,13 @@ SPECS = [
           read_only=True),
     Param('target_host', '127.0.0.1', 'Address of the real-time target', '', '',
           read_only=True),
+    Param('key_file', '', 'Path of the file holding the key shared with the target (mode '
+          '0600, at least 32 bytes; the key itself is never a parameter); udp backend',
+          '', 'docs/protocol.md, Key handling', read_only=True),
     Param('target_port', 15230, 'UDP port of the real-time target', '', 'docs/protocol.md',
           min=1, max=65535, read_only=True),
-    Param('local_port', 0, 'UDP port the bridge binds (0: any free port)', '', '', min=0,
-          max=65535, read_only=True),
+    Param('local_port', 0, 'UDP port the bridge binds, on the interface that routes to '
+          'target_host only (0: any free port)', '', '', min=0, max=65535, read_only=True),
     Param('control_rate_hz', 1000.0, "Sample rate of the target's loop (must match it)", 'Hz',
           'Section 1.4: laser at 1 kHz', min=10.0, max=1e5, read_only=True),
     Param('running', True, 'Ask the target to stream (false: target idles at safe_voltage)',
@@ -164,7 +173,7 @@ class SafetyGate:
         self._outside = 0
         self.counts = {'rejected_commands': 0, 'clamped_commands': 0,
                        'slew_limited_commands': 0, 'timeouts': 0, 'estops': 0,
-                       'ignored_commands': 0, 'stale_commands': 0}
+                       'ignored_commands': 0, 'stale_commands': 0, 'ao_mismatches': 0}
 
     def configure(self, v_min, v_max, slew_v_per_s, safe_voltage, command_timeout_s,
                   estop_min_m, estop_max_m, estop_samples):
@@ -270,6 +279,14 @@ class SafetyGate:
             return None
         return self._let_through(value)
 
+    def latch(self, reason, kind):
+        """Latch a fault like the emergency stop (safe ramp until estop_reset), counted."""
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        if not self.estop:
+            self.estop = reason
+            if self.newest is not None:
+                self.fired[kind] = self.newest
+
     def reset_estop(self):
         """Clear a latched emergency stop; return whether one was latched."""
         was = bool(self.estop)
@@ -299,26 +316,50 @@ def scaling_from(values):
 # --------------------------------------------------------------------------- backends
 
 class UdpLink:
-    """The host end of docs/protocol.md: one socket, a receive thread, sequence numbers."""
+    """The host end of docs/protocol.md: one connected socket, a receive thread.
+
+    The socket is bound to the address of the interface that routes to the target (never
+    0.0.0.0) and connected to (host, port): the kernel hands it datagrams from the
+    target's address only. protocol.HostEnd seals what goes out and screens what comes
+    in; on_packet sees only packets it accepted.
+    """
 
     hardware_id = 'udp'
 
-    def __init__(self, host, port, local_port, on_packet):
-        self.addr = (host, port)
+    def __init__(self, host, port, local_port, on_packet, key):
+        try:
+            ip = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
+        except (OSError, UnicodeError) as e:
+            raise ValueError(f'target_host {host!r} does not resolve to an IPv4 address: '
+                             f'{getattr(e, "strerror", None) or e}') from None
+        self.addr = (ip, port)
         self.hardware_id = f'udp://{host}:{port}'
         self.on_packet = on_packet
-        self.session = int.from_bytes(__import__('os').urandom(4), 'little')
+        self.end = P.HostEnd(key)
+        self.session = self.end.session
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.sock.bind(('0.0.0.0' if host not in ('127.0.0.1', 'localhost') else host,
-                        local_port))
+        try:
+            self.local_ip = route_source(ip, port)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            self.sock.bind((self.local_ip, local_port))
+            self.sock.connect(self.addr)
+        except OSError as e:
+            self.sock.close()
+            raise ValueError(f'cannot open the link to {ip}:{port} from local port '
+                             f'{local_port}: {e.strerror}') from None
+        self.local_port = self.sock.getsockname()[1]
         self.sock.settimeout(0.05)
-        self._seq = 0
         self._hb_seq = 0
+        self._seq = 0
+        self._last_hb = None        # (state, rate) of the newest heartbeat sent
         self._send_lock = threading.Lock()
         self._closed = threading.Event()
         self.errors = 0
         self.thread = threading.Thread(target=self._receive, name='bridge_rx', daemon=True)
+
+    @property
+    def counts(self):
+        return self.end.counts
 
     def start(self):
         self.thread.start()
@@ -328,9 +369,9 @@ class UdpLink:
         self.thread.join(1.0)
         self.sock.close()
 
-    def _send(self, data):
+    def _send(self, pkt):
         try:
-            self.sock.sendto(data, self.addr)
+            self.sock.send(self.end.seal(pkt))
         except OSError:
             # No target listening (ICMP refused) or no route: the liveness check reports it.
             self.errors += 1
@@ -338,21 +379,20 @@ class UdpLink:
     def send_command(self, answers, ao):
         with self._send_lock:
             self._seq = (self._seq + 1) & 0xFFFFFFFF
-            pkt = P.Command(seq=self._seq, t_ns=time.monotonic_ns(), answers=answers,
-                            ao=(ao,), session=self.session)
-            self._send(P.encode(pkt))
+            self._send(P.Command(seq=self._seq, t_ns=time.monotonic_ns(), answers=answers,
+                                 ao=(ao,)))
 
     def send_heartbeat(self, state, rate_hz):
         with self._send_lock:
+            self._last_hb = (state, rate_hz)
             self._hb_seq = (self._hb_seq + 1) & 0xFFFFFFFF
-            pkt = P.Heartbeat(seq=self._hb_seq, t_ns=time.monotonic_ns(), state=state,
-                              rate_hz=rate_hz, session=self.session)
-            self._send(P.encode(pkt))
+            self._send(P.Heartbeat(seq=self._hb_seq, t_ns=time.monotonic_ns(), state=state,
+                                   rate_hz=rate_hz))
 
     def _receive(self):
         while not self._closed.is_set():
             try:
-                data, _ = self.sock.recvfrom(2048)
+                data = self.sock.recv(2048)
             except socket.timeout:
                 continue
             except OSError:
@@ -364,12 +404,25 @@ class UdpLink:
                 time.sleep(0.001)
                 continue
             rx_ns = time.monotonic_ns()
-            try:
-                pkt = P.decode(data)
-            except P.ProtocolError as e:
-                self.on_packet(e, rx_ns)
+            challenge = self.end.challenge
+            pkt = self.end.open(data)
+            if pkt is None:
                 continue
+            if self.end.challenge != challenge and self._last_hb is not None:
+                # A (re)started target's challenge: say again what we want, carrying it,
+                # rather than wait a heartbeat period.
+                self.send_heartbeat(*self._last_hb)
             self.on_packet(pkt, rx_ns)
+
+
+def route_source(ip, port):
+    """Return the local address the kernel would send to (ip, port) from."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect((ip, port))       # a route lookup; UDP sends nothing
+        return probe.getsockname()[0]
+    finally:
+        probe.close()
 
 
 def _first_sentence(error):
@@ -399,6 +452,7 @@ class DaqmxLink:
             raise BackendUnavailable(f'backend nidaqmx cannot reach the NI-DAQmx driver: '
                                      f'{_first_sentence(e)}.') from None
         self.hardware_id = f'nidaqmx:{ao_channel},{ai_channels}'
+        self.counts = {}
         self.nidaqmx = nidaqmx
         self.on_packet = on_packet
         self.scaling = scaling
@@ -490,6 +544,10 @@ class HardwareBridge(Node):
     def __init__(self, **kwargs):
         super().__init__('hardware_bridge', **kwargs)
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
+        # First, before anything is created: a missing or unsafe key file ends the
+        # start in one line (exit status 2).
+        self.key = P.load_key(self.params['key_file']) \
+            if self.params['backend'] == 'udp' else None
         self.rate = self.params['control_rate_hz']
         self.dt_ns = int(round(1e9 / self.rate))
         self.scaling = scaling_from(self.params.values)
@@ -502,8 +560,11 @@ class HardwareBridge(Node):
         self.counts = {'steps': 0, 'samples': 0, 'late_commands': 0, 'in_time_commands': 0,
                        'drives': 0, 'unmatched_commands': 0, 'lost_samples': 0,
                        'duplicated_samples': 0, 'reordered_samples': 0, 'stale_samples': 0,
-                       'late_samples': 0, 'bad_packets': 0, 'crc_errors': 0, 'target_losses': 0,
+                       'late_samples': 0, 'bad_packets': 0, 'target_losses': 0,
                        'target_restarts': 0, 'streams': 0}
+        # AO volts sent per sample answered, to hold the target's reports against.
+        self._sent_ao = {}
+        self._prev_ao = None         # (seq, AO) of the newest sample published
         self.latencies = collections.deque(maxlen=5000)    # command round trips, ns
         self.transits = collections.deque(maxlen=5000)     # sample transit beyond the least
         self.target = {}            # the target's counters from its last heartbeat
@@ -546,7 +607,8 @@ class HardwareBridge(Node):
         if v['backend'] == 'nidaqmx':
             return DaqmxLink(v['daqmx_ao_channel'], v['daqmx_ai_channels'], self.rate,
                              self._on_packet, self.scaling, v['safe_voltage'])
-        return UdpLink(v['target_host'], v['target_port'], v['local_port'], self._on_packet)
+        return UdpLink(v['target_host'], v['target_port'], v['local_port'], self._on_packet,
+                       self.key)
 
     def _make_reset_service(self):
         try:
@@ -625,10 +687,7 @@ class HardwareBridge(Node):
 
     # -- from the target --------------------------------------------------------------
     def _on_packet(self, pkt, rx_ns):
-        if isinstance(pkt, P.ProtocolError):
-            with self.lock:
-                self.counts['crc_errors' if isinstance(pkt, P.CrcError) else 'bad_packets'] += 1
-            return
+        # Only packets the link accepted (authentic, fresh, for this session) come here.
         with self.lock:
             self.last_rx_s = rx_ns * 1e-9
             back = self.target_lost
@@ -678,6 +737,9 @@ class HardwareBridge(Node):
             self.counts['stale_samples'] = self.samples.stale
             if verdict != 'new':
                 return      # older than a sample already published: useless downstream
+            mismatch = self._check_ao(s)
+            if mismatch:
+                self.gate.latch(mismatch, 'ao_mismatches')
             base_seq, base_stamp = self.stream
             stamp = base_stamp + P.seq_diff(s.seq, base_seq) * self.dt_ns
             if self.first_stamp_ns is None:
@@ -703,6 +765,7 @@ class HardwareBridge(Node):
             safe = self.gate.on_sample(index, shown, self.scaling.piezo_from_ao(s.ao[0]))
             if safe is not None:
                 to_send = (s.seq, self.scaling.ao_from_piezo(safe))
+                self._note_sent(*to_send)
                 self._note_drive(safe)
             fault = self.gate.fault
             self.last_seq = s.seq
@@ -737,6 +800,42 @@ class HardwareBridge(Node):
         self.answered_seq = None
         self.counts['streams'] += 1
         self.gate.start(0, self.scaling.piezo_from_ao(s.ao[0]))
+        self._sent_ao.clear()
+        self._prev_ao = None
+
+    def _note_sent(self, answers, ao):
+        self._sent_ao.setdefault(answers, set()).add(ao)
+        if len(self._sent_ao) > 8192:
+            self._sent_ao = {a: v for a, v in self._sent_ao.items()
+                             if P.seq_diff(answers, a) < 4096}
+
+    def _check_ao(self, s):
+        """Return why the AO sample s reports in force is not what the bridge sent, or ''.
+
+        The AO must be one the bridge sent for the sample it answers (1e-9 V: the wire
+        carries float64 exactly), or, flagged slew-limited by the target, lie between the
+        AO before it and such a command. Before the stream's first command it is the
+        target's own (its safe voltage).
+        """
+        ao, a = s.ao[0], s.applied_answers
+        prev = self._prev_ao[1] if self._prev_ao is not None and \
+            P.seq_diff(s.seq, self._prev_ao[0]) == 1 else None
+        self._prev_ao = (s.seq, ao)
+        if a == P.NO_SEQ:
+            return ''
+        sent = self._sent_ao.get(a)
+        if not sent:
+            return (f'AO mismatch: the target applies {ao:.6g} V (AO) for sample {a}, which '
+                    'the bridge sent no command for: driving to safe_voltage')
+        tol = 1e-9
+        if any(abs(ao - c) <= tol for c in sent):
+            return ''
+        if s.flags & P.FLAG_SLEW_LIMITED and (prev is None or any(
+                min(prev, c) - tol <= ao <= max(prev, c) + tol for c in sent)):
+            return ''
+        return (f'AO mismatch: the target applies {ao:.6g} V (AO) for sample {a}, the '
+                f'bridge sent {", ".join(f"{c:.6g}" for c in sorted(sent))} V: driving to '
+                'safe_voltage')
 
     # -- from the controller ----------------------------------------------------------
     def _seq_of(self, stamp_ns):
@@ -776,6 +875,7 @@ class HardwareBridge(Node):
             if u is None:
                 return
             self.answered_seq = seq
+            self._note_sent(seq, self.scaling.ao_from_piezo(u))
             self._note_drive(u)
             fault = self.gate.fault
         self.link.send_command(seq, self.scaling.ao_from_piezo(u))
@@ -791,6 +891,8 @@ class HardwareBridge(Node):
         with self.lock:
             counts = dict(self.counts)
             counts.update(self.gate.counts)
+            for k, v in self.link.counts.items():
+                counts[k] = counts.get(k, 0) + v
             fault = self.gate.fault
             lat = np.array(self.latencies, dtype=float)
             tr = np.array(self.transits, dtype=float)

@@ -1,7 +1,7 @@
 """target_emulator: the UDP real-time target emulator (bridge.target) as a ROS node.
 
-    ros2 run piezo_flapper_ros target_emulator --ros-args -p control_rate_hz:=1000.0
-    target_emulator --port 15230 --rate 1000 --drop 0.01      # no ROS at all
+    ros2 run piezo_flapper_ros target_emulator --ros-args -p key_file:=bridge.key
+    target_emulator --key-file bridge.key --port 15230 --drop 0.01      # no ROS at all
 
 With no arguments, or with --ros-args, it is a node: the plant model's parameters are
 plant_simulator's (same names, set live), the injected fault rates can be set live too,
@@ -13,8 +13,12 @@ import sys
 import threading
 
 from .common import Param
+from ..core import thesis
 
 RUN_SPECS = [
+    Param('key_file', '', 'Path of the file holding the key shared with the bridge (mode '
+          '0600, at least 32 bytes; the key itself is never a parameter)', '',
+          'docs/protocol.md, Key handling', read_only=True),
     Param('host', '127.0.0.1', 'Address the target binds', '', '', read_only=True),
     Param('port', 15230, 'UDP port the target listens on', '', 'docs/protocol.md', min=0,
           max=65535, read_only=True),
@@ -24,6 +28,15 @@ RUN_SPECS = [
           'Section 3.6 emergency stop', min=-20.0, max=150.0, read_only=True),
     Param('host_timeout_s', 0.2, 'No packet from the host for this long: go safe', 's', '',
           min=1e-3, max=60.0, read_only=True),
+    Param('command_v_min', thesis.AMP_OUTPUT_MIN_V, "Lowest piezo voltage a command may ask "
+          "for; the target refuses any below", 'V', 'Section 3.6: -20 V', min=-20.0,
+          max=150.0, read_only=True),
+    Param('command_v_max', thesis.AMP_OUTPUT_MAX_V, "Highest piezo voltage a command may ask "
+          "for; the target refuses any above", 'V', 'Section 3.6: +150 V', min=-20.0,
+          max=150.0, read_only=True),
+    Param('command_slew_v_per_s', 1.0e5, "The target's own slew limit on the AO it applies",
+          'V/s', "the bridge's slew_limit_v_per_s default; amplifier 1.55e6 V/s", min=1.0,
+          max=thesis.AMP_SLEW_V_PER_S, read_only=True),
     Param('drop_rate', 0.0, 'Injected: probability a sample is not sent', '', '', min=0.0,
           max=1.0),
     Param('duplicate_rate', 0.0, 'Injected: probability a sample is sent twice', '', '',
@@ -44,6 +57,7 @@ def _node_class():
 
     from .common import ParameterSet
     from .plant_simulator import MODEL_SPECS, plant_params_from, _PLANT_FIELDS
+    from ..bridge.protocol import load_key
     from ..bridge.target import FaultInjection, TargetConfig, TargetEmulator
 
     def faults_from(values):
@@ -58,7 +72,10 @@ def _node_class():
             v = self.params.values
             cfg = TargetConfig(host=v['host'], port=v['port'], rate_hz=v['control_rate_hz'],
                                safe_voltage=v['safe_voltage'],
-                               host_timeout_s=v['host_timeout_s'], faults=faults_from(v))
+                               host_timeout_s=v['host_timeout_s'], faults=faults_from(v),
+                               key=load_key(v['key_file']), v_min=v['command_v_min'],
+                               v_max=v['command_v_max'],
+                               slew_v_per_s=v['command_slew_v_per_s'])
             try:
                 self.emulator = TargetEmulator(cfg, plant_params_from(v))
             except OSError as e:
