@@ -295,6 +295,50 @@ class SafetyGate:
         return was
 
 
+class AoCheck:
+    """Hold the AO each sample reports in force against what the bridge sent (no I/O).
+
+    A sample's AO must be one the bridge sent for the sample it answers (1e-9 V: the wire
+    carries float64 exactly), or, flagged slew-limited by the target, lie between the AO
+    before it and such a command. Before the stream's first command it is the target's
+    own (its safe voltage). Anything else is a target that applies what nobody asked for.
+    """
+
+    TOL_V = 1e-9
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self):
+        self._sent = {}         # sample seq answered -> AO volts sent for it
+        self._prev = None       # (seq, AO) of the newest sample checked
+
+    def sent(self, answers, ao):
+        self._sent.setdefault(answers, set()).add(ao)
+        if len(self._sent) > 8192:
+            self._sent = {a: v for a, v in self._sent.items()
+                          if 0 <= P.seq_diff(answers, a) < 4096}
+
+    def check(self, s):
+        """Return why the AO sample s reports is not one the bridge sent, or ''."""
+        ao, a = s.ao[0], s.applied_answers
+        prev = self._prev[1] if self._prev is not None and \
+            P.seq_diff(s.seq, self._prev[0]) == 1 else None
+        self._prev = (s.seq, ao)
+        if a == P.NO_SEQ:
+            return ''
+        sent = self._sent.get(a)
+        tol = self.TOL_V
+        if sent and any(abs(ao - c) <= tol for c in sent):
+            return ''
+        if sent and s.flags & P.FLAG_SLEW_LIMITED and (prev is None or any(
+                min(prev, c) - tol <= ao <= max(prev, c) + tol for c in sent)):
+            return ''
+        what = ', '.join(f'{c:.6g}' for c in sorted(sent)) + ' V' if sent else 'no command'
+        return (f'AO mismatch: the target applies {ao:.6g} V (AO) for sample {a}, the '
+                f'bridge sent {what}: driving to safe_voltage')
+
+
 def gate_from(values, period_s, gate=None):
     args = (values['v_min'], values['v_max'], values['slew_limit_v_per_s'],
             values['safe_voltage'], values['command_timeout_s'], values['estop_min_m'],
@@ -562,9 +606,7 @@ class HardwareBridge(Node):
                        'duplicated_samples': 0, 'reordered_samples': 0, 'stale_samples': 0,
                        'late_samples': 0, 'bad_packets': 0, 'target_losses': 0,
                        'target_restarts': 0, 'streams': 0}
-        # AO volts sent per sample answered, to hold the target's reports against.
-        self._sent_ao = {}
-        self._prev_ao = None         # (seq, AO) of the newest sample published
+        self.ao_check = AoCheck()
         self.latencies = collections.deque(maxlen=5000)    # command round trips, ns
         self.transits = collections.deque(maxlen=5000)     # sample transit beyond the least
         self.target = {}            # the target's counters from its last heartbeat
@@ -737,7 +779,7 @@ class HardwareBridge(Node):
             self.counts['stale_samples'] = self.samples.stale
             if verdict != 'new':
                 return      # older than a sample already published: useless downstream
-            mismatch = self._check_ao(s)
+            mismatch = self.ao_check.check(s)
             if mismatch:
                 self.gate.latch(mismatch, 'ao_mismatches')
             base_seq, base_stamp = self.stream
@@ -765,7 +807,7 @@ class HardwareBridge(Node):
             safe = self.gate.on_sample(index, shown, self.scaling.piezo_from_ao(s.ao[0]))
             if safe is not None:
                 to_send = (s.seq, self.scaling.ao_from_piezo(safe))
-                self._note_sent(*to_send)
+                self.ao_check.sent(*to_send)
                 self._note_drive(safe)
             fault = self.gate.fault
             self.last_seq = s.seq
@@ -800,42 +842,7 @@ class HardwareBridge(Node):
         self.answered_seq = None
         self.counts['streams'] += 1
         self.gate.start(0, self.scaling.piezo_from_ao(s.ao[0]))
-        self._sent_ao.clear()
-        self._prev_ao = None
-
-    def _note_sent(self, answers, ao):
-        self._sent_ao.setdefault(answers, set()).add(ao)
-        if len(self._sent_ao) > 8192:
-            self._sent_ao = {a: v for a, v in self._sent_ao.items()
-                             if P.seq_diff(answers, a) < 4096}
-
-    def _check_ao(self, s):
-        """Return why the AO sample s reports in force is not what the bridge sent, or ''.
-
-        The AO must be one the bridge sent for the sample it answers (1e-9 V: the wire
-        carries float64 exactly), or, flagged slew-limited by the target, lie between the
-        AO before it and such a command. Before the stream's first command it is the
-        target's own (its safe voltage).
-        """
-        ao, a = s.ao[0], s.applied_answers
-        prev = self._prev_ao[1] if self._prev_ao is not None and \
-            P.seq_diff(s.seq, self._prev_ao[0]) == 1 else None
-        self._prev_ao = (s.seq, ao)
-        if a == P.NO_SEQ:
-            return ''
-        sent = self._sent_ao.get(a)
-        if not sent:
-            return (f'AO mismatch: the target applies {ao:.6g} V (AO) for sample {a}, which '
-                    'the bridge sent no command for: driving to safe_voltage')
-        tol = 1e-9
-        if any(abs(ao - c) <= tol for c in sent):
-            return ''
-        if s.flags & P.FLAG_SLEW_LIMITED and (prev is None or any(
-                min(prev, c) - tol <= ao <= max(prev, c) + tol for c in sent)):
-            return ''
-        return (f'AO mismatch: the target applies {ao:.6g} V (AO) for sample {a}, the '
-                f'bridge sent {", ".join(f"{c:.6g}" for c in sorted(sent))} V: driving to '
-                'safe_voltage')
+        self.ao_check.clear()
 
     # -- from the controller ----------------------------------------------------------
     def _seq_of(self, stamp_ns):
@@ -875,7 +882,7 @@ class HardwareBridge(Node):
             if u is None:
                 return
             self.answered_seq = seq
-            self._note_sent(seq, self.scaling.ao_from_piezo(u))
+            self.ao_check.sent(seq, self.scaling.ao_from_piezo(u))
             self._note_drive(u)
             fault = self.gate.fault
         self.link.send_command(seq, self.scaling.ao_from_piezo(u))

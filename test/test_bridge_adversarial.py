@@ -1,0 +1,591 @@
+"""A third party on the link between hardware_bridge and the real-time target (issue 22).
+
+The attacker is any local process with a socket on 127.0.0.1, without the key: it forges
+packets, replays and reorders the ones it has seen (a sniffer's copies: the tests take
+them from the real host's socket), sends non-finite values and version-1 packets, and
+takes the target's port once the target is gone. Each case must be refused and counted,
+the stack voltage must not move, the target must go on serving the real host, and the
+bridge must reach its safe state. Most of it is checked on the protocol ends and the
+emulator in this process (no rclpy); a few graph tests run the bridge and the emulator
+as processes. Waits have generous deadlines and nothing asserts wall-clock timing.
+"""
+
+import math
+import socket
+import struct
+import threading
+import time
+import zlib
+
+import numpy as np
+import pytest
+
+from piezo_flapper_ros.bridge import protocol as P
+from piezo_flapper_ros.bridge.target import TargetConfig, TargetEmulator
+from piezo_flapper_ros.nodes.hardware_bridge import AoCheck
+
+KEY = P.LinkKey.generate()
+WRONG = P.LinkKey.generate()        # what an attacker without the key signs with
+ADDR = ('127.0.0.1', 40001)
+OTHER = ('127.0.0.1', 40002)
+
+
+def v1_command(ao, seq=0xFFFFFFF0, answers=0, session=1):
+    """A version-1 COMMAND (CRC-32 trailer, no tag): what the old protocol accepted."""
+    body = (struct.pack('<4sBBHIIQ', b'PFRB', 1, P.COMMAND, 0, session, seq, 0)
+            + struct.pack('<IB3x', answers, 1) + struct.pack('<d', ao))
+    return body + struct.pack('<I', zlib.crc32(body))
+
+
+def _hb(state=P.STATE_RUN):
+    return P.Heartbeat(seq=0, t_ns=0, state=state, rate_hz=1e3)
+
+
+def _bound_pair():
+    """A host and a target end that have done the challenge round trip (ADDR bound)."""
+    host, target = P.HostEnd(KEY), P.TargetEnd(KEY)
+    assert target.open(host.seal(_hb()), ADDR) is None       # no challenge yet
+    assert target.counts['unbound_packets'] == 1 and target.challenge_due[0] == ADDR
+    reply = target.seal(_hb(), peer=target.challenge_due[1])
+    assert isinstance(host.open(reply), P.Heartbeat) and host.challenge == target.challenge
+    assert isinstance(target.open(host.seal(_hb()), ADDR), P.Heartbeat)
+    assert target.host == ADDR and target.host_session == host.session
+    return host, target
+
+
+# --------------------------------------------------------------------------- the ends
+
+def test_forged_packets_are_refused_by_both_ends_and_counted():
+    host, target = _bound_pair()
+    before = dict(target.counts)
+    # Whatever a forger fills in, its tag is not the key's: refused before anything is
+    # read, one count each.
+    for pkt in (P.Command(seq=2**32 - 1, t_ns=0, answers=0, ao=(10.0,),
+                          session=host.session, peer=target.challenge, counter=2**60),
+                _hb(P.STATE_IDLE), _hb(P.STATE_RUN)):
+        pkt.session, pkt.peer = host.session, target.challenge
+        assert target.open(P.encode(pkt, WRONG, P.HOST), ADDR) is None
+    assert target.counts['auth_failures'] == before['auth_failures'] + 3
+    forged_sample = P.Sample(seq=1, t_ns=0, ai=(0.0, 0.0, 0.0), ao=(7.5,),
+                             session=target.session, peer=host.session, counter=2**40)
+    assert host.open(P.encode(forged_sample, WRONG, P.TARGET)) is None
+    assert host.counts['auth_failures'] == 1
+    # The forged high counter moved no window: the real packets still pass.
+    assert isinstance(target.open(host.seal(_hb()), ADDR), P.Heartbeat)
+    assert isinstance(host.open(target.seal(_hb())), P.Heartbeat)
+
+
+def test_replayed_and_reordered_packets_are_accepted_once_at_most():
+    host, target = _bound_pair()
+    seen = [host.seal(P.Command(seq=i, t_ns=0, answers=i, ao=(1.0,))) for i in range(1, 6)]
+    # Reordered by the network within the window: each accepted once (the command
+    # sequence tracker then counts the order).
+    order = [2, 0, 1, 4, 3]
+    assert all(target.open(seen[i], ADDR) is not None for i in order)
+    # Every replay, in any order, afterwards: refused and counted.
+    for i in (4, 0, 2, 2, 1, 3):
+        assert target.open(seen[i], ADDR) is None
+    assert target.counts['replayed_packets'] == 6
+    # Older than the window (1024 packets): refused even if never seen.
+    late = host.seal(P.Command(seq=9, t_ns=0, answers=9, ao=(1.0,)))
+    for _ in range(1100):
+        target.open(host.seal(_hb()), ADDR)
+    assert target.open(late, ADDR) is None and target.counts['replayed_packets'] == 7
+    # The same from the target: a replayed sample is refused by the host.
+    s = target.seal(P.Sample(seq=1, t_ns=0, ai=(5.0, 0.0, 0.0), ao=(1.0,)))
+    assert host.open(s) is not None and host.open(s) is None
+    assert host.counts['replayed_packets'] == 1
+
+
+def test_version_1_and_non_finite_packets_are_refused_and_counted():
+    host, target = _bound_pair()
+    assert target.open(v1_command(10.0), ADDR) is None
+    assert target.counts['version_refused'] == 1
+    # Non-finite values, even sealed with the key (a broken host): refused by the decoder.
+    for v in (math.nan, math.inf, -math.inf):
+        assert target.open(host.seal(P.Command(seq=1, t_ns=0, answers=0, ao=(v,))),
+                           ADDR) is None
+    assert target.counts['non_finite_packets'] == 3
+    bad_rate = host.seal(P.Heartbeat(seq=0, t_ns=0, state=P.STATE_RUN, rate_hz=math.nan))
+    assert target.open(bad_rate, ADDR) is None and target.counts['non_finite_packets'] == 4
+    s = target.seal(P.Sample(seq=1, t_ns=0, ai=(math.nan, 0.0, 0.0), ao=(1.0,)))
+    assert host.open(s) is None and host.counts['non_finite_packets'] == 1
+
+
+def test_the_target_session_is_bound_to_the_address_and_session_that_opened_it():
+    host, target = _bound_pair()
+    # A sniffed packet of the bound session, sent from another address: refused.
+    assert target.open(host.seal(_hb(P.STATE_IDLE)), OTHER) is None
+    assert target.counts['wrong_peer'] == 1
+    # A second key holder while the first is alive: refused, the binding stays.
+    other = P.HostEnd(KEY)
+    other.challenge = target.challenge
+    assert target.open(other.seal(_hb()), OTHER, host_silent=False) is None
+    assert target.counts['session_busy'] == 1 and target.host == ADDR
+    # Recorded packets of the first session (its challenge)...
+    recorded = [host.seal(_hb()) for _ in range(3)]
+    assert target.open(recorded[0], ADDR) is not None
+    # ...and the first host silent: the second takes over through a new challenge.
+    old = target.challenge
+    assert target.open(other.seal(_hb()), OTHER, host_silent=True) is None
+    assert target.challenge != old and target.host is None
+    assert target.challenge_due == (OTHER, other.session)
+    other.open(target.seal(_hb(), peer=other.session))
+    assert target.open(other.seal(_hb()), OTHER) is not None and target.host == OTHER
+    # What was recorded before the release is never accepted again, from anywhere.
+    for data in recorded[1:]:
+        for addr in (ADDR, OTHER):
+            assert target.open(data, addr, host_silent=True) is None
+    assert target.host == OTHER and target.counts['sessions'] == 2
+
+
+def test_the_host_refuses_other_sessions_and_retired_targets():
+    host, target = _bound_pair()
+    # A sample meant for an earlier bridge session (a replay from an old run).
+    assert host.open(target.seal(P.Sample(seq=1, t_ns=0, ai=(0.0,) * 3, ao=(0.0,)),
+                                 peer=host.session ^ 1)) is None
+    assert host.counts['foreign_packets'] == 1
+    old_hb = target.seal(_hb())
+    restarted = P.TargetEnd(KEY)                        # the target process restarted
+    assert host.open(restarted.seal(_hb(), peer=host.session)) is not None
+    assert host.target_session == restarted.session
+    # Packets of the target it replaced are refused from then on, though authentic.
+    assert host.open(old_hb) is None and host.counts['retired_sessions'] == 1
+
+
+def test_ao_check_names_a_target_applying_what_the_bridge_did_not_send():
+    c = AoCheck()
+    c.sent(10, 1.0)
+    c.sent(11, 1.5)
+
+    def sample(seq, ao, answers, flags=0):
+        return P.Sample(seq=seq, t_ns=0, ai=(0.0,) * 3, ao=(ao,), applied_answers=answers,
+                        flags=flags)
+    assert c.check(sample(10, 0.0, P.NO_SEQ)) == ''      # the stream's own AO, at first
+    assert c.check(sample(11, 1.0, 10)) == ''
+    assert c.check(sample(12, 1.5, 11)) == ''
+    assert 'sent 1.5 V' in c.check(sample(13, 7.5, 11))  # 150 V nobody asked for
+    assert 'no command' in c.check(sample(14, 1.0, 99))
+    # Slew-limited by the target: between the AO before and the command, not beyond.
+    c.clear()
+    c.sent(20, 5.0)
+    c.check(sample(20, 1.0, P.NO_SEQ))
+    assert c.check(sample(21, 2.0, 20, P.FLAG_SLEW_LIMITED)) == ''
+    assert 'AO mismatch' in c.check(sample(22, 6.0, 20, P.FLAG_SLEW_LIMITED))
+    assert 'AO mismatch' in c.check(sample(23, 2.0, 20))  # held short without the flag
+
+
+# --------------------------------------------------------------------------- the emulator
+
+class Host:
+    """The real host end over a socket; keeps every datagram it sent (a sniffer's view)."""
+
+    def __init__(self, port, ao=1.0):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind(('127.0.0.1', 0))
+        self.sock.connect(('127.0.0.1', port))
+        self.sock.settimeout(0.2)
+        self.end = P.HostEnd(KEY)
+        self.ao = ao
+        self.sent = []
+        self.samples = []
+        self.heartbeats = []
+        self.seq = 0
+        self._last_hb = -math.inf
+
+    def send(self, pkt):
+        data = self.end.seal(pkt)
+        self.sent.append(data)
+        self.sock.send(data)
+
+    def run(self, until, answer=True, heartbeat=True, timeout=60.0):
+        """Stream until until(self) is true; answer each new sample with self.ao."""
+        deadline = time.monotonic() + timeout
+        while not until(self):
+            assert time.monotonic() < deadline, 'the target stopped serving the host'
+            if heartbeat and time.monotonic() - self._last_hb > 0.05:
+                self.send(_hb())
+                self._last_hb = time.monotonic()
+            try:
+                data = self.sock.recv(2048)
+            except (socket.timeout, ConnectionRefusedError):
+                continue
+            challenge = self.end.challenge
+            pkt = self.end.open(data)
+            if pkt is not None and self.end.challenge != challenge and heartbeat:
+                self.send(_hb())
+            if isinstance(pkt, P.Heartbeat):
+                self.heartbeats.append(pkt)
+            elif isinstance(pkt, P.Sample):
+                self.samples.append(pkt)
+                if answer:
+                    self.seq += 1
+                    self.send(P.Command(seq=self.seq, t_ns=0, answers=pkt.seq, ao=(self.ao,)))
+
+
+class Emulator:
+    def __init__(self, **kw):
+        self.emu = TargetEmulator(TargetConfig(port=0, key=KEY, **kw))
+        self.thread = threading.Thread(target=self.emu.run, daemon=True)
+        self.thread.start()
+        self.addr = ('127.0.0.1', self.emu.port)
+
+    def close(self):
+        self.emu.stop()
+        self.thread.join(10.0)
+        self.emu.close()
+
+
+def _attacker():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(('127.0.0.1', 0))
+    return s
+
+
+def test_a_third_socket_cannot_move_the_stack_or_keep_the_target_from_its_host():
+    e = Emulator(safe_voltage=0.0)
+    evil = _attacker()
+    try:
+        host = Host(e.emu.port, ao=1.0)          # 20 V at the piezo
+        host.run(lambda h: len(h.samples) >= 100)
+        n0 = len(host.samples)
+        seen = list(host.sent)                   # what a sniffer has seen so far
+        unbound0 = e.emu.counts['unbound_packets']
+        # The issue's attack: AO 10 V (200 V) with a high sequence number, forged,
+        # in version 1, and every packet the host sent replayed in reverse order.
+        sent = {'forged': 0, 'v1': 0, 'replay': 0}
+        for i in range(50):
+            for state in (P.STATE_RUN, P.STATE_IDLE):
+                hb = _hb(state)
+                hb.session, hb.peer, hb.counter = host.end.session, e.emu.link.challenge, 2**62
+                evil.sendto(P.encode(hb, WRONG, P.HOST), e.addr)
+                sent['forged'] += 1
+            cmd = P.Command(seq=2**32 - 2, t_ns=0, answers=(host.samples[-1].seq + i),
+                            ao=(10.0,), session=host.end.session, peer=e.emu.link.challenge,
+                            counter=2**62 + i)
+            evil.sendto(P.encode(cmd, WRONG, P.HOST), e.addr)
+            evil.sendto(v1_command(10.0, answers=host.samples[-1].seq + i), e.addr)
+            sent['forged'] += 1
+            sent['v1'] += 1
+        for data in reversed(seen):
+            evil.sendto(data, e.addr)
+            sent['replay'] += 1
+        # The host keeps streaming through it all.
+        c = e.emu.counts
+
+        def replays():
+            return c['wrong_peer'] + c['unbound_packets'] - unbound0
+        host.run(lambda h: c['auth_failures'] >= sent['forged']
+                 and c['version_refused'] >= sent['v1']
+                 and replays() >= sent['replay'] and len(h.samples) >= n0 + 200)
+        alive = e.thread.is_alive()
+    finally:
+        evil.close()
+        e.close()
+    # Each case refused and counted, exactly: nothing from the attacker got further.
+    assert alive
+    assert c['auth_failures'] == sent['forged'] and c['version_refused'] == sent['v1']
+    # Sniffed packets from another address: of the bound session (wrong peer), or sent
+    # before the host had the challenge (unbound); none reached the replay window.
+    assert replays() == sent['replay'] and c['wrong_peer'] > 0
+    assert c['replayed_packets'] == 0
+    assert c['sessions'] == 1 and c['commands_refused'] == 0 and c['tick_errors'] == 0
+    # The stack voltage never moved: every AO in force was the host's 1.0 V (20 V), and
+    # the amplifier monitor (AI2, piezo V / 20) never read more than that.
+    s = host.samples
+    applied = [x.ao[0] for x in s if x.applied_answers != P.NO_SEQ]
+    assert applied and set(applied) == {1.0}
+    assert max(x.ai[2] for x in s) <= 1.0 + 1e-9
+    # One stream, every sample in order: the forged stream ends never reached it.
+    assert all(not x.flags & P.FLAG_STREAM_START for x in s[1:])
+    assert np.all(np.diff([x.seq for x in s]) == 1)
+
+
+def test_replayed_run_heartbeats_cannot_keep_the_target_from_its_watchdog():
+    e = Emulator(safe_voltage=0.0, host_timeout_s=0.05)
+    evil = _attacker()
+    try:
+        host = Host(e.emu.port, ao=2.0)          # 40 V
+        host.run(lambda h: len(h.samples) >= 50)
+        seen = list(host.sent)
+        host.sock.close()                        # the host dies
+        # The attacker replays the host's RUN heartbeats, from its own address and
+        # spoofing nothing: the target must still fall back to the safe voltage.
+        deadline = time.monotonic() + 60.0
+        while e.emu.counts['safe_events'] == 0 and time.monotonic() < deadline:
+            for data in seen[-20:]:
+                evil.sendto(data, e.addr)
+            time.sleep(0.01)
+        # Keep replaying a while longer: the target stays safe.
+        for data in seen:
+            evil.sendto(data, e.addr)
+        while e.emu.counts['wrong_peer'] + e.emu.counts['unbound_packets'] < 20 \
+                and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    finally:
+        evil.close()
+        e.close()
+    c = e.emu.counts
+    assert c['safe_events'] == 1 and not e.emu.streaming
+    assert e.emu.ao == pytest.approx(0.0, abs=1e-12)
+    assert e.emu.plant.output.v_piezo == pytest.approx(0.0, abs=1e-6)
+    assert c['wrong_peer'] > 0 and c['sessions'] == 1
+
+
+def test_the_target_refuses_out_of_window_values_and_slew_limits_its_own_ao():
+    # The bound host itself misbehaves (a broken or compromised bridge with the key).
+    e = Emulator(slew_v_per_s=1.0e3, v_max=100.0)     # 1 V per 1 ms tick at the piezo
+    try:
+        host = Host(e.emu.port, ao=2.0)                # 40 V asked at once
+        host.run(lambda h: len(h.samples) >= 30)
+        host.ao = 7.5                                  # 150 V: above v_max = 100 V
+        n = len(host.samples)
+        host.run(lambda h: e.emu.counts['commands_refused'] >= 20 and len(h.samples) > n + 20)
+    finally:
+        e.close()
+    c = e.emu.counts
+    s = host.samples
+    ao = np.array([x.ao[0] for x in s])
+    # Never more than the target's own slew limit per tick (1e3 V/s x 1 ms / 20 = 0.05 V
+    # at AO0), whatever the command asked; flagged where it held the AO short.
+    assert np.max(np.abs(np.diff(ao))) <= 0.05 * (1 + 1e-6)
+    assert any(x.flags & P.FLAG_SLEW_LIMITED for x in s) and c['slew_limited'] > 0
+    # 150 V commands are refused (not clamped): the AO stays at most 40 V.
+    assert ao.max() <= 2.0 + 1e-12 and c['commands_refused'] >= 20
+
+
+def test_an_error_in_the_tick_is_counted_and_the_loop_keeps_serving():
+    e = Emulator()
+    try:
+        host = Host(e.emu.port, ao=1.0)
+        host.run(lambda h: len(h.samples) >= 30)
+        real_step = e.emu.plant.step
+        fail = {'left': 3}
+
+        def step(*a, **kw):
+            if fail['left']:
+                fail['left'] -= 1
+                raise FloatingPointError('injected')
+            return real_step(*a, **kw)
+        e.emu.plant.step = step
+        host.run(lambda h: e.emu.counts['tick_errors'] >= 3)
+        n = len(host.samples)
+        host.run(lambda h: len(h.samples) >= n + 100)
+        alive = e.thread.is_alive()
+    finally:
+        e.close()
+    # Three ticks failed, each counted; each ended the stream with the AO safe; the
+    # host's next heartbeat started a new one and it is served again at 1.0 V.
+    assert alive and e.emu.counts['tick_errors'] == 3
+    starts = [x for x in host.samples if x.flags & P.FLAG_STREAM_START]
+    assert 2 <= len(starts) <= 4         # the first stream, and one after each error
+    tail = host.samples[-50:]
+    assert all(x.ao[0] == 1.0 for x in tail)
+
+
+# --------------------------------------------------------------------------- the graph
+
+def _graph_helpers():
+    # The bridge and emulator process helpers of the graph tests (their key fixture too).
+    import test_hardware_bridge as hb
+    return hb
+
+
+def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(tmp_path):
+    """Bridge + emulator processes; an attacker socket forges, in version 1 and 2.
+
+    No controller: the bridge's watchdog holds safe_voltage (10 V here, so that the
+    stack is visibly held) from 1 s into the stream. The attacker wants 200 V.
+    """
+    safe_v = 10.0
+    hb = _graph_helpers()
+    bridge_port = hb._free_port()
+    loop = hb.Loop(tmp_path, bridge={'safe_voltage': safe_v, 'local_port': bridge_port})
+    evil = _attacker()
+    sent = {'to_target': 0, 'v1': 0, 'to_bridge': 0, 'as_target': 0}
+    try:
+        loop.start()
+        loop.wait(lambda: loop.diag.count('samples') > 1000 and loop.diag.count('timeouts')
+                  == 1, 60.0, 'no stream or no watchdog')
+        target = ('127.0.0.1', loop.target.port)
+        for i in range(100):
+            for state in (P.STATE_RUN, P.STATE_IDLE):
+                evil.sendto(P.encode(_hb(state), WRONG, P.HOST), target)
+                sent['to_target'] += 1
+            evil.sendto(P.encode(P.Command(seq=2**32 - 1, t_ns=0, answers=i, ao=(10.0,),
+                                           counter=2**62), WRONG, P.HOST), target)
+            sent['to_target'] += 1
+            evil.sendto(v1_command(10.0, answers=i), target)
+            sent['v1'] += 1
+            # Samples of a dead laser (-1 mm: would latch the e-stop) to the bridge.
+            forged = P.Sample(seq=2**31 + i, t_ns=0, ai=(0.0, 0.0, 0.0), ao=(7.5,),
+                              flags=P.FLAG_STREAM_START, counter=2**62)
+            evil.sendto(P.encode(forged, WRONG, P.TARGET), ('127.0.0.1', bridge_port))
+            sent['to_bridge'] += 1
+        # The target's counters come back in its heartbeats, republished by the bridge.
+        loop.wait(lambda: loop.diag.count('target_auth_failures') == sent['to_target']
+                  and loop.diag.count('target_version_refused') == sent['v1'], 60.0,
+                  'target counts')
+        during = loop.diag.last
+        # Now the target dies and the attacker takes its address (its port is free):
+        # the bridge's connected socket reads it, and must still call the target lost.
+        loop.target.kill()
+        evil.close()
+        evil = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        evil.bind(target)
+        lost = []
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline and not lost:
+            for k in range(10):
+                hb_ = P.Heartbeat(seq=k, t_ns=0, state=P.STATE_RUN, rate_hz=hb.RATE,
+                                  counter=2**62 + k)
+                evil.sendto(P.encode(hb_, WRONG, P.TARGET), ('127.0.0.1', bridge_port))
+                evil.sendto(P.encode(forged, WRONG, P.TARGET), ('127.0.0.1', bridge_port))
+                sent['as_target'] += 2
+            loop.client.spin_until(lambda: False, 0.02)
+            lost = [d for d in loop.diag.statuses[-5:]
+                    if 'real-time target lost' in d['_message']]
+        loop.wait(lambda: loop.diag.count('auth_failures') == sent['as_target'], 60.0,
+                  'bridge auth failures')
+    finally:
+        evil.close()
+        loop.close()
+    # While the target lived: forged packets to the bridge's port from another address
+    # never reached it (its socket is connected to the target): nothing counted, no
+    # e-stop from the dead-laser samples, one stream.
+    assert int(during['auth_failures']) == 0 and int(during['bad_packets']) == 0
+    assert int(during['estops']) == 0 and int(during['streams']) == 1
+    assert int(during['target_sessions']) == 1 and int(during['target_wrong_peer']) == 0
+    # The stack held the bridge's safe voltage: its monitor never read above it.
+    eff = np.array([m.effort[0] for m in loop.collector.messages['measurement']])
+    assert eff.size > 1000 and eff.max() <= safe_v + 1e-6
+    assert eff[-100:] == pytest.approx(safe_v, abs=1e-6)
+    # Once the attacker spoke from the target's address: every packet refused and
+    # counted, and the bridge reported the target lost (ERROR) all the same.
+    assert lost and lost[0]['_level'] == 2
+    d = loop.diag.last
+    assert int(d['auth_failures']) == sent['as_target'] and int(d['target_restarts']) == 0
+
+
+def test_bridge_refuses_to_start_without_a_safe_key_file(tmp_path):
+    import subprocess
+    import sys
+    import yaml
+    hb = _graph_helpers()
+    key = tmp_path / 'open.key'
+    key.write_text('k' * 64)
+    key.chmod(0o644)
+    for path, why in (('', 'no key file given'), (str(tmp_path / 'none'), 'No such file'),
+                      (str(key), 'group or others may access it')):
+        pfile = tmp_path / 'p.yaml'
+        with open(pfile, 'w') as f:
+            yaml.safe_dump({'/hardware_bridge': {'ros__parameters': {'key_file': path}}}, f)
+        r = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.nodes.hardware_bridge',
+                            '--ros-args', '--params-file', str(pfile)], env=hb._env(),
+                           capture_output=True, text=True, timeout=120)
+        err = [line for line in r.stderr.splitlines() if line.strip()]
+        assert r.returncode == 2 and len(err) == 1 and why in err[0], r.stderr
+        assert 'Traceback' not in r.stderr and 'k' * 64 not in r.stderr
+
+
+class RogueTarget:
+    """A target with the key that reports what it was sent until `lie` is set."""
+
+    def __init__(self, key, rate):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(('127.0.0.1', 0))
+        self.sock.settimeout(0.001)
+        self.port = self.sock.getsockname()[1]
+        self.end = P.TargetEnd(key)
+        self.rate = rate
+        self.lie = False
+        self.seq = 0
+        self.commands = 0
+        self.rogue_samples = 0
+        self.received = []          # AO of every command, in arrival order
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _hb(self, peer=None):
+        return self.end.seal(P.Heartbeat(seq=0, t_ns=0, state=P.STATE_RUN, rate_hz=self.rate),
+                             peer=peer)
+
+    def _run(self):
+        streaming, cmd, last_hb = False, None, 0.0
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(2048)
+                pkt = self.end.open(data, addr)
+                if self.end.challenge_due is not None:
+                    a, session = self.end.challenge_due
+                    self.end.challenge_due = None
+                    self.sock.sendto(self._hb(peer=session), a)
+                if isinstance(pkt, P.Heartbeat):
+                    streaming = pkt.state == P.STATE_RUN
+                elif isinstance(pkt, P.Command):
+                    cmd = (pkt.answers, pkt.ao[0])
+                    self.commands += 1
+                    self.received.append(pkt.ao[0])
+                continue
+            except socket.timeout:
+                pass
+            if self.end.host is None:
+                continue
+            if time.monotonic() - last_hb > 0.05:
+                self.sock.sendto(self._hb(), self.end.host)
+                last_hb = time.monotonic()
+            if streaming:
+                answers, ao = cmd if cmd is not None else (P.NO_SEQ, 0.0)
+                if cmd is not None and self.lie:
+                    ao = 7.5                      # 150 V the bridge never sent
+                    self.rogue_samples += 1
+                s = P.Sample(seq=self.seq, t_ns=time.monotonic_ns(), ai=(5.0, 0.0, 0.0),
+                             ao=(ao,), applied_answers=answers,
+                             flags=P.FLAG_STREAM_START if self.seq == 0 else 0)
+                self.sock.sendto(self.end.seal(s), self.end.host)
+                self.seq += 1
+
+    def close(self):
+        self._stop.set()
+        self.thread.join(10.0)
+        self.sock.close()
+
+
+def test_bridge_latches_a_fault_when_the_target_applies_what_it_did_not_send(tmp_path):
+    hb = _graph_helpers()
+    rogue = RogueTarget(P.load_key(hb._key_file(tmp_path)), hb.RATE)
+    client = hb.Client()
+    # No controller: the bridge's watchdog sends the safe commands (0 V) the target
+    # answers, honestly at first, then reporting 7.5 V (150 V) in force.
+    bridge = hb.Bridge(tmp_path, hb._bridge_params(rogue.port, running=True,
+                                                   min_subscribers=0))
+    diag = hb.Diagnostics(client)
+    try:
+        assert client.spin_until(lambda: rogue.commands >= 20, 120.0), diag.last
+        # A diagnostics message that covers the honest samples after 20 commands.
+        seq = rogue.seq
+        assert client.spin_until(lambda: int(diag.last.get('samples', -1)) >= seq, 60.0)
+        honest = dict(diag.last)
+        rogue.lie = True
+        assert client.spin_until(lambda: 'AO mismatch' in diag.last.get('_message', ''),
+                                 60.0), diag.last
+        n = rogue.commands
+        assert client.spin_until(lambda: rogue.commands >= n + 20, 60.0)
+        after = list(rogue.received[n:])
+        latched = dict(diag.last)
+    finally:
+        bridge.stop()
+        rogue.close()
+        client.close()
+    # While the target applied what it was sent, no mismatch (the watchdog's own fault
+    # is the only one: no controller runs).
+    assert int(honest['ao_mismatches']) == 0
+    # Once it reported an AO nobody sent: an ERROR latched like the e-stop (it still
+    # holds 20 commands later), counted, and every command since is the safe voltage
+    # (0 V at the piezo = 0 V at AO0), never the 150 V the target claims.
+    assert latched['_level'] == 2 and latched['estop'].startswith('AO mismatch')
+    assert int(latched['ao_mismatches']) >= 1 and rogue.rogue_samples >= 1
+    assert after and all(ao == 0.0 for ao in after)
