@@ -175,6 +175,32 @@ def test_ao_check_names_a_target_applying_what_the_bridge_did_not_send():
     assert 'AO mismatch' in c.check(sample(23, 2.0, 20))  # held short without the flag
 
 
+def test_hostile_drive_values_are_refused_not_clamped_and_do_not_feed_the_watchdog():
+    from piezo_flapper_ros.nodes.hardware_bridge import SafetyGate
+    g = SafetyGate(v_min=-20.0, v_max=150.0, slew_v_per_s=1e5, safe_voltage=0.0,
+                   command_timeout_s=0.05, estop_min_m=-1e-5, estop_max_m=1e-5,
+                   estop_samples=3, period_s=1e-3)
+    g.start(0, 0.0)
+    assert g.on_drive(0, 30.0) == 30.0
+    # A publisher's 1e9 V (issue 22) and non-finite values: data no drive of this stack
+    # means, refused and counted, the drive let through last stays 30 V.
+    for v in (1e9, -1e9, 1000.001, math.nan, math.inf):
+        assert g.on_drive(1, v) is None
+    assert g.counts['rejected_commands'] == 5 and g.last == 30.0
+    # Up to 1 kV it is a drive beyond the window: slew-limited from the AO in force (0 V:
+    # no sample has reported the 30 V yet; 1e5 V/s x 1 ms = 100 V), then clamped to 150 V.
+    assert g.on_drive(1, 1000.0) == 100.0 and g.counts['slew_limited_commands'] == 1
+    g.on_sample(2, 0.0, 130.0)
+    assert g.on_drive(2, 1000.0) == 150.0 and g.counts['clamped_commands'] == 1
+    # Refused drives are not fresh, however many arrive: the last fresh one answered
+    # sample 2, so the watchdog fires at the first sample past the start grace (1 s =
+    # 1000 samples), 1001, where the 50-sample command timeout applies again.
+    for k in range(3, 1100):
+        g.on_drive(k, 1e9)
+        g.on_sample(k, 0.0, 150.0)
+    assert g.watchdog and g.counts['timeouts'] == 1 and g.fired['watchdog'] == 1001
+
+
 # --------------------------------------------------------------------------- the emulator
 
 class Host:

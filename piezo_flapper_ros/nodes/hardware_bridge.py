@@ -36,8 +36,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from .common import (LOCKSTEP_QOS, lockstep_publisher, ns_to_stamp, Param, ParameterSet,
-                     run_node, RUN_TIME)
+from .common import (LOCKSTEP_QOS, lockstep_publisher, MAX_VOLTAGE_V, ns_to_stamp, Param,
+                     ParameterSet, run_node, RUN_TIME)
 from ..bag.reader import decode_joint_state, encode_joint_state, joint_state_entry
 from ..bridge import protocol as P
 from ..bridge.target import set_realtime_priority
@@ -142,6 +142,11 @@ class BackendUnavailable(ValueError):
 # watchdog that fired then would override, with safe commands, the very drives the
 # controller is catching up with, while its PI winds up. The stack is at rest then.
 START_GRACE_S = 1.0
+
+
+def drive_plausible(value):
+    """Whether a drive (piezo V) is data at all: finite and within +-MAX_VOLTAGE_V."""
+    return math.isfinite(value) and abs(value) <= MAX_VOLTAGE_V
 
 
 class SafetyGate:
@@ -264,9 +269,10 @@ class SafetyGate:
 
         A drive answering a sample more than command_timeout_s older than the newest is
         returned as None too (counted stale): a controller that lags that far is not
-        controlling, and does not hold the watchdog off.
+        controlling, and does not hold the watchdog off. A value no drive of this stack
+        can mean (non-finite, or beyond common.MAX_VOLTAGE_V) is refused, not clamped.
         """
-        if not math.isfinite(value):
+        if not drive_plausible(value):
             self.counts['rejected_commands'] += 1
             return None
         if self.newest is not None and self.newest - seq > self._limit(self.newest):
@@ -373,7 +379,7 @@ class UdpLink:
     def __init__(self, host, port, local_port, on_packet, key):
         try:
             ip = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
-        except (OSError, UnicodeError) as e:
+        except (OSError, UnicodeError, ValueError) as e:
             raise ValueError(f'target_host {host!r} does not resolve to an IPv4 address: '
                              f'{getattr(e, "strerror", None) or e}') from None
         self.addr = (ip, port)
@@ -873,7 +879,7 @@ class HardwareBridge(Node):
             self.counts['drives'] += 1
             seq = self._seq_of(stamp) if not self.finished else None
             if seq is None:
-                if math.isfinite(v):
+                if drive_plausible(v):
                     self.counts['unmatched_commands'] += 1
                 else:
                     self.gate.counts['rejected_commands'] += 1
