@@ -218,3 +218,33 @@ def _consistent(node, values):
         from piezo_flapper_ros.nodes.plant_simulator import plant_params_from
         return not plant_params_from(values).problems()
     return True
+
+
+def test_reference_beyond_what_the_stack_can_do_is_refused():
+    # Issue 22: an amplitude of 1 m was accepted and the loop wound up at the limit
+    # silently. The stack reaches +-82 um (Table 6 free stroke) and its amplifier
+    # -20...+150 V (Section 3.6): a waveform leaving either is refused when set.
+    from rclpy.parameter import Parameter
+    from piezo_flapper_ros.nodes.reference_generator import ReferenceGenerator
+    client = Client()
+    gen = ReferenceGenerator(context=client.ctx)
+    try:
+        def set_(**values):
+            r = gen.set_parameters_atomically([Parameter(k, value=v)
+                                               for k, v in values.items()])
+            return r.successful, r.reason
+        for values in ({'amplitude': 1.0}, {'offset': 80e-6},        # 1 m; 87.5 um peak
+                       {'kind': 'step', 'offset': 0.0, 'amplitude': -83e-6},
+                       {'unit': 'V', 'amplitude': 80.0, 'offset': 75.0},   # 155 V peak
+                       {'unit': 'V', 'kind': 'ramp', 'high': 50.0, 'low': -21.0}):
+            ok, reason = set_(**values)
+            assert not ok and 'beyond what the stack can do' in reason, (values, reason)
+        assert gen.params['amplitude'] == 7.5e-6 and gen.params['unit'] == 'm'
+        # At the limits exactly: accepted (0-82 um; Table 15's 0-150 V sine).
+        assert set_(amplitude=41e-6, offset=41e-6) == (True, '')
+        assert set_(unit='V', amplitude=75.0, offset=75.0) == (True, '')
+        # A ramp needs its own unit with it: its default high (50 V) is no displacement.
+        assert not set_(unit='m', kind='ramp', amplitude=1e-6, offset=1e-6)[0]
+    finally:
+        gen.destroy_node()
+        client.close()

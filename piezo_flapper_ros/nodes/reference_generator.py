@@ -69,6 +69,37 @@ SPECS = [
 ]
 
 
+# What the stack can do: no drive moves the flapper beyond the APA60SM's free stroke
+# (Table 6: 82 um) either way, and the amplifier puts out -20...+150 V (Section 3.6). A
+# reference outside is refused when set: a loop asked for it only winds up at the limit.
+REACH = {'m': (-thesis.APA_FREE_STROKE_M, thesis.APA_FREE_STROKE_M),
+         'V': (thesis.AMP_OUTPUT_MIN_V, thesis.AMP_OUTPUT_MAX_V)}
+
+
+def reference_extremes(values):
+    """Return the (lowest, highest) value the waveform of these parameters takes."""
+    kind = values['kind']
+    if kind == 'ramp':
+        ends = (values['high'], values['low'])
+    elif kind == 'step':
+        ends = (values['offset'], values['offset'] + values['amplitude'])
+    else:
+        ends = (values['offset'] - abs(values['amplitude']),
+                values['offset'] + abs(values['amplitude']))
+    return min(ends), max(ends)
+
+
+def reach_problem(values):
+    """Return why the waveform leaves what the stack can do (REACH), or ''."""
+    lo, hi = reference_extremes(values)
+    a, b = REACH[values['unit']]
+    if lo < a or hi > b:
+        return (f"the {values['kind']} reference spans [{lo:g}, {hi:g}] {values['unit']}, "
+                f"beyond what the stack can do, [{a:g}, {b:g}] {values['unit']} (Table 6 "
+                'free stroke, Section 3.6 amplifier range)')
+    return ''
+
+
 def reference_from(values):
     """Build the core Reference from the node's parameter values (ValueError if invalid)."""
     kind = values['kind']
@@ -117,7 +148,7 @@ class ReferenceGenerator(Node):
             reference_from(merged)
         except (ValueError, TypeError) as e:
             return str(e)
-        return ''
+        return reach_problem(merged)
 
     def _apply(self, changed):
         self.reference = reference_from(self.params.values)
