@@ -455,6 +455,9 @@ def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(
                   and loop.diag.count('target_version_refused') == sent['v1'], 60.0,
                   'target counts')
         during = loop.diag.last
+        # This process lags the SCHED_FIFO loop: have every sample published so far.
+        loop.wait(lambda: len(loop.collector.messages.get('measurement', ()))
+                  >= int(during['samples']), 60.0, 'samples not all received')
         # Now the target dies and the attacker takes its address (its port is free):
         # the bridge's connected socket reads it, and must still call the target lost.
         loop.target.kill()
@@ -486,7 +489,7 @@ def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(
     assert int(during['target_sessions']) == 1 and int(during['target_wrong_peer']) == 0
     # The stack held the bridge's safe voltage: its monitor never read above it.
     eff = np.array([m.effort[0] for m in loop.collector.messages['measurement']])
-    assert eff.size > 1000 and eff.max() <= safe_v + 1e-6
+    assert eff.size >= int(during['samples']) > 1000 and eff.max() <= safe_v + 1e-6
     assert eff[-100:] == pytest.approx(safe_v, abs=1e-6)
     # Once the attacker spoke from the target's address: every packet refused and
     # counted, and the bridge reported the target lost (ERROR) all the same.
