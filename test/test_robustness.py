@@ -62,6 +62,7 @@ def _bad_messages(now_ns):
             ('feedforward', joint_state(stamp, ('feedforward',), (0.0,), (inf,))),
             ('feedforward', joint_state(stamp, ('feedforward',), (0.0,), (1e6,))),
             ('drive', joint_state(stamp, ('drive',), (), (nan,))),
+            ('drive', joint_state(stamp, ('drive',), (), (1e9,))),     # issue 22
         ]
     # A stamp 50 ms back is only "backwards" once the run is past 50 ms.
     for stamp in (far, back) if now_ns >= 50_000_000 else (far,):

@@ -28,7 +28,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .common import (entry, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
-                     lockstep_subscription, ns_to_stamp, Param, ParameterSet,
+                     lockstep_subscription, MAX_VOLTAGE_V, ns_to_stamp, Param, ParameterSet,
                      REALTIME_RATE_HZ, run_node, RUN_TIME, stamp_to_ns)
 from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
@@ -389,7 +389,8 @@ class PlantSimulator(Node):
 
     def _on_drive(self, msg):
         v = entry(msg, 'drive', 'effort')
-        if not math.isfinite(v):
+        if not (math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V):
+            # Beyond 1 kV is no drive of this stack (issue 22: 1e9 V was recorded as applied).
             self.counts['rejected_commands'] += 1
             return
         t_ns = stamp_to_ns(msg.header.stamp)
@@ -412,7 +413,7 @@ class PlantSimulator(Node):
 
     def _on_drive_info(self, msg, info):
         v = entry(msg, 'drive', 'effort')
-        if not math.isfinite(v):
+        if not (math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V):
             self.counts['rejected_commands'] += 1
             return
         t_ns = stamp_to_ns(msg.header.stamp)
