@@ -17,6 +17,7 @@ import threading
 import time
 import zlib
 
+from hypothesis import given, settings, strategies as st
 import numpy as np
 import pytest
 
@@ -305,6 +306,12 @@ def test_a_third_socket_cannot_move_the_stack_or_keep_the_target_from_its_host()
         host.run(lambda h: c['auth_failures'] >= sent['forged']
                  and c['version_refused'] >= sent['v1']
                  and replays() >= sent['replay'] and len(h.samples) >= n0 + 200)
+        # The forged high sequence numbers (issue 22: they made the target drop the
+        # bridge's commands, the ramp to safe included) moved nothing: the host's next
+        # command, 0.5 V (10 V), is the one in force.
+        n1 = len(host.samples)
+        host.ao = 0.5
+        host.run(lambda h: len(h.samples) >= n1 + 100)
         alive = e.thread.is_alive()
     finally:
         evil.close()
@@ -318,11 +325,13 @@ def test_a_third_socket_cannot_move_the_stack_or_keep_the_target_from_its_host()
     assert c['replayed_packets'] == 0
     assert c['sessions'] == 1 and c['commands_refused'] == 0 and c['tick_errors'] == 0
     # The stack voltage never moved: every AO in force was the host's 1.0 V (20 V), and
-    # the amplifier monitor (AI2, piezo V / 20) never read more than that.
+    # the amplifier monitor (AI2, piezo V / 20) never read more than that; then its
+    # 0.5 V took over (a command or two in flight still at 1.0 V).
     s = host.samples
-    applied = [x.ao[0] for x in s if x.applied_answers != P.NO_SEQ]
+    applied = [x.ao[0] for x in s[:n1] if x.applied_answers != P.NO_SEQ]
     assert applied and set(applied) == {1.0}
     assert max(x.ai[2] for x in s) <= 1.0 + 1e-9
+    assert all(x.ao[0] == 0.5 for x in s[-50:]) and c['commands_lost'] == 0
     # One stream, every sample in order: the forged stream ends never reached it.
     assert all(not x.flags & P.FLAG_STREAM_START for x in s[1:])
     assert np.all(np.diff([x.seq for x in s]) == 1)
@@ -618,3 +627,41 @@ def test_bridge_latches_a_fault_when_the_target_applies_what_it_did_not_send(tmp
     assert latched['_level'] == 2 and latched['estop'].startswith('AO mismatch')
     assert int(latched['ao_mismatches']) >= 1 and rogue.rogue_samples >= 1
     assert after and all(ao == 0.0 for ao in after)
+
+
+# --------------------------------------------------------------------------- fuzzing
+
+@pytest.fixture(scope='module')
+def idle_target():
+    """An emulator that is never run: its packet handling is called directly."""
+    emu = TargetEmulator(TargetConfig(port=0, key=KEY))
+    yield emu
+    emu.close()
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.one_of(st.binary(max_size=300),
+                      st.tuples(st.integers(0, 87), st.integers(0, 255)),
+                      st.tuples(st.integers(0, 80), st.binary(max_size=40))))
+def test_no_datagram_raises_in_either_end_or_in_the_target(idle_target, data):
+    """Random bytes, single-byte edits and splices of an authentic COMMAND, to both ends."""
+    emu = idle_target
+    good = P.HostEnd(KEY).seal(P.Command(seq=1, t_ns=0, answers=0, ao=(1.0,)))
+    if isinstance(data, bytes):
+        dgram = data
+    elif isinstance(data[1], int):
+        i, b = data
+        dgram = good[:i] + bytes([b]) + good[i + 1:]
+    else:
+        i, tail = data
+        dgram = good[:i] + tail
+    before = (emu.ao, emu.streaming, dict(emu.counts))
+    emu._on_datagram(dgram, OTHER)           # not through _guarded: it must not raise
+    # A host end never accepts it either: no host packet verifies as the target's.
+    assert P.HostEnd(KEY).open(dgram) is None
+    # None of it carries the target's challenge: no state changed, and each datagram
+    # was counted exactly once, under one reason.
+    assert (emu.ao, emu.streaming, emu.link.host) == before[:2] + (None,)
+    changed = {k: emu.counts[k] - before[2][k] for k in emu.counts
+               if emu.counts[k] != before[2][k]}
+    assert list(changed.values()) == [1], changed
