@@ -202,6 +202,44 @@ def test_hostile_drive_values_are_refused_not_clamped_and_do_not_feed_the_watchd
     assert g.watchdog and g.counts['timeouts'] == 1 and g.fired['watchdog'] == 1001
 
 
+def test_the_bridge_socket_is_connected_to_the_target_and_hears_no_one_else():
+    from piezo_flapper_ros.nodes.hardware_bridge import UdpLink
+    target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target.bind(('127.0.0.1', 0))
+    got = []
+    link = UdpLink('127.0.0.1', target.getsockname()[1], 0,
+                   lambda pkt, rx: got.append(pkt), KEY)
+    link.start()
+    evil = _attacker()
+    try:
+        # Bound to the address of the interface that routes to the target (loopback
+        # here), never 0.0.0.0, and connected to the target.
+        assert link.sock.getsockname()[0] == '127.0.0.1'
+        assert link.sock.getpeername() == target.getsockname()
+        # The bridge's heartbeat reaches the target; answer it, and from elsewhere.
+        link.send_heartbeat(P.STATE_IDLE, 1e3)
+        target.settimeout(30.0)
+        data, bridge_addr = target.recvfrom(2048)
+        hb = P.decode(data, KEY, P.HOST)
+        end = P.TargetEnd(KEY)
+        replies = [end.seal(P.Heartbeat(seq=k, t_ns=0, state=P.STATE_IDLE, rate_hz=1e3),
+                            peer=hb.session) for k in range(2)]
+        evil.sendto(replies[0], bridge_addr)     # authentic, but not from the target
+        target.sendto(replies[1], bridge_addr)
+        deadline = time.monotonic() + 30.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.1)
+    finally:
+        link.close()
+        evil.close()
+        target.close()
+    # Only the target's came through (both would pass the link's checks): the kernel
+    # dropped the other unread.
+    assert len(got) == 1 and isinstance(got[0], P.Heartbeat) and got[0].seq == 1
+    assert link.end.challenge == end.challenge and not any(link.counts.values())
+
+
 # --------------------------------------------------------------------------- the emulator
 
 class Host:
