@@ -35,7 +35,8 @@ def _params(cycles, f=F, **over):
     return graph_parameters(node_params, RATE)
 
 
-def _run(params, processes=False, namespace='', cycles=3, f=F, during=None, timeout=300.0):
+def _run(params, processes=False, namespace='', cycles=3, f=F, during=None, timeout=300.0,
+         analyses=None):
     client = Client()
     graph = Graph(params, namespace=namespace, processes=processes)
     try:
@@ -46,8 +47,10 @@ def _run(params, processes=False, namespace='', cycles=3, f=F, during=None, time
             during(client, graph, collector)
         run_lockstep(client, graph, int(round(cycles / f * RATE)) * DT_NS, collector, timeout)
         # The analyzer reports a cycle when a sample of the next arrives; the run ends
-        # with the sample at t = cycles/f, which closes the last cycle.
-        client.spin_until(lambda: len(collector.messages['analysis']) >= cycles, 30.0)
+        # with the sample at t = cycles/f, which closes the last cycle (`analyses`: how
+        # many full cycles a run of `cycles` periods holds, when it has a settle period).
+        n = int(cycles) if analyses is None else analyses
+        client.spin_until(lambda: len(collector.messages['analysis']) >= n, 30.0)
         return collector
     finally:
         graph.stop()
@@ -129,7 +132,7 @@ def test_start_s_holds_the_reference_and_cycle_0_starts_with_the_waveform():
     col = _run(_params(cycles, **{'reference_generator': {'start_s': start},
                                   'hysteresis_analyzer': {'start_s': start},
                                   'plant_simulator': {'duration_s': start + cycles / F}}),
-               cycles=cycles + start * F)
+               cycles=cycles + start * F, analyses=cycles)
     ref = make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2, frequency_hz=F,
                          cycles=cycles)
     core = simulate(_Held(ref, start), RATE, mode='pi_feedforward')
