@@ -153,7 +153,7 @@ def main(argv=None):
                 raise scn.ScenarioError(f'no scenario named {", ".join(sorted(missing))}')
         if not chosen:
             raise scn.ScenarioError('no scenario selected')
-    except scn.ScenarioError as e:
+    except (scn.ScenarioError, FileNotFoundError) as e:
         print(f'campaign: {e}', file=sys.stderr)
         return experiment.EXIT_BAD_INPUT
     os.makedirs(args.out, exist_ok=True)

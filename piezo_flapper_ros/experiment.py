@@ -229,18 +229,39 @@ def summary_line(report):
             + f" [{report['steps']} steps, {report['wall_time_s']:.1f} s wall]")
 
 
+def scenario_file(arg):
+    """Return the scenario path as given, else the installed scenarios/<arg>.yaml.
+
+    A user outside the repository names a shipped scenario without knowing where the
+    package's share/ is.
+    """
+    if os.path.exists(arg) or os.sep in arg:
+        return arg
+    from . import config_path
+    try:
+        folder = config_path('scenarios')
+    except FileNotFoundError as e:
+        raise scn.ScenarioError(str(e)) from None
+    name = arg[:-5] if arg.endswith('.yaml') else arg
+    path = os.path.join(folder, name + '.yaml')
+    if not os.path.isfile(path):
+        raise scn.ScenarioError(f'{arg}: no such file, nor a scenario of that name in {folder}')
+    return path
+
+
 def main(argv=None):
     from rclpy.utilities import remove_ros_args
     argv = remove_ros_args(sys.argv if argv is None else ['experiment'] + list(argv))[1:]
     ap = argparse.ArgumentParser(prog='experiment', description=__doc__.split('\n')[0])
-    ap.add_argument('scenario', help='scenario YAML file (config/scenarios/)')
+    ap.add_argument('scenario', help='scenario YAML file, or the name of an installed one '
+                    '(config/scenarios/<name>.yaml)')
     ap.add_argument('--out', required=True, help='output folder; the run goes in <out>/<name>')
     ap.add_argument('--processes', action='store_true',
                     help='one process per node instead of all composed in this one')
     ap.add_argument('--timeout', type=float, default=None, help='wall-time limit of the run, s')
     args = ap.parse_args(argv)
     try:
-        sc = scn.load(args.scenario)
+        sc = scn.load(scenario_file(args.scenario))
         report = run(sc, args.out, args.processes, args.timeout)
     except scn.ScenarioError as e:
         print(f'experiment: {e}', file=sys.stderr)

@@ -93,7 +93,7 @@ def fastdds_profile():
     """
     try:
         path = config_path('fastdds_profile.xml')
-    except Exception:   # noqa: BLE001 - not installed where ament_index can find it
+    except FileNotFoundError:   # neither a source tree nor an installed share/
         return None
     return path if os.path.isfile(path) else None
 

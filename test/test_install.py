@@ -95,3 +95,88 @@ def test_ros2_run_starts_node_and_param_reads_back(prefix, exe):
             proc.wait()
     # A clean Ctrl-C: the ros2/demos main() returns normally.
     assert proc.returncode == 0, proc.stdout.read().decode(errors='replace')[-2000:]
+
+
+# -- run from another folder, without the environment a setup script gives -------------
+def _bare_env(prefix):
+    """The installed copy's PYTHONPATH and PATH only: no AMENT_PREFIX_PATH (issue 21)."""
+    env = _env(prefix)
+    del env['AMENT_PREFIX_PATH']
+    return env
+
+
+def _run_elsewhere(prefix, tmp_path, exe, *args, timeout=120):
+    path = os.path.join(str(prefix), 'bin', exe)
+    return subprocess.run([path, *args], cwd=tmp_path, env=_bare_env(prefix),
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_campaign_finds_installed_scenarios_without_ament_prefix_path(prefix, tmp_path):
+    # The scenario folder is read before any run: a name that matches none of them must
+    # end in campaign's own one-line refusal (exit 2), not in ament_index's OSError.
+    r = _run_elsewhere(prefix, tmp_path, 'campaign', '--out', 'c', '--only', 'no_such_run')
+    assert r.returncode == 2, r.stderr
+    assert 'Traceback' not in r.stderr and 'AMENT_PREFIX_PATH' not in r.stderr, r.stderr
+    assert r.stderr.strip() == 'campaign: no scenario named no_such_run', r.stderr
+
+
+def test_experiment_resolves_an_installed_scenario_name(prefix, tmp_path):
+    from piezo_flapper_ros import experiment
+    code = ('import sys; from piezo_flapper_ros import experiment as e; '
+            'print(e.scenario_file(sys.argv[1]))')
+    r = subprocess.run([sys.executable, '-c', code, 'section44_step'], cwd=tmp_path,
+                       env=_bare_env(prefix), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    # The installed copy, under this prefix's share/, not the source tree's.
+    want = os.path.join(str(prefix), 'share', 'piezo_flapper_ros', 'config', 'scenarios',
+                        'section44_step.yaml')
+    assert r.stdout.strip() == want
+    r = _run_elsewhere(prefix, tmp_path, 'experiment', 'no_such_run', '--out', 'e')
+    assert r.returncode == experiment.EXIT_BAD_INPUT, r.stderr
+    assert 'Traceback' not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_graph_finds_installed_fastdds_profile(prefix, tmp_path):
+    # Without it node processes started by Graph lose the 0.1 s heartbeat (README).
+    code = 'from piezo_flapper_ros.graph import fastdds_profile; print(fastdds_profile())'
+    r = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=_bare_env(prefix),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == os.path.join(str(prefix), 'share', 'piezo_flapper_ros',
+                                            'config', 'fastdds_profile.xml')
+
+
+@pytest.mark.parametrize('exe,args,code', [
+    ('design_check', (), 0),              # the analytic check of Table 5 / Table 6 passes
+    ('analyze', ('no_bag',), 2),          # bad input: one line, exit 2 (docs)
+    ('identify', ('no_bag', '--out', 'p.yaml'), 2),
+    ('tune', ('--model', 'no_model.yaml', '--out', 'g.yaml'), 2),
+])
+def test_tools_run_elsewhere_without_ament_prefix_path(prefix, tmp_path, exe, args, code):
+    r = _run_elsewhere(prefix, tmp_path, exe, *args)
+    assert r.returncode == code, r.stdout + r.stderr
+    assert 'Traceback' not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize('exe', sorted(NODES))
+def test_node_starts_elsewhere_without_ament_prefix_path(prefix, tmp_path, exe):
+    from piezo_flapper_ros.graph import Client
+    path = os.path.join(str(prefix), 'lib', 'piezo_flapper_ros', exe)
+    name = f'{exe}_elsewhere'
+    param, value = NODES[exe]
+    proc = subprocess.Popen([path, '--ros-args', '-r', f'__node:={name}', '-p',
+                             f'{param}:={value}'], cwd=tmp_path, env=_bare_env(prefix),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    client = Client('elsewhere_probe')
+    try:
+        got = client.get_parameters(f'/{name}', [param], timeout=30.0)
+        assert got[param] == value
+    finally:
+        client.close()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, proc.stdout.read().decode(errors='replace')[-2000:]
