@@ -16,6 +16,7 @@ from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import analyze_cycles, inner_mean
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.nodes.common import joint_state
 
 RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)
 DT_NS = 100_000
@@ -324,3 +325,32 @@ def test_two_namespaced_actuators_side_by_side(processes):
     assert np.array_equal(_laser(c1), r1.laser)
     assert np.array_equal(_laser(c2), r2.laser)
     assert not math.isclose(np.ptp(r1.laser), np.ptp(r2.laser), rel_tol=0.2)
+
+
+def test_pi_mode_counts_the_unused_feedforward_without_refusing_it():
+    # In pi mode the controller steps on measurement + reference; the compensator's
+    # feedforward for that step often comes after it. Not a fault (issue 21): counted as
+    # feedforward_unused, never as a refused stamp (which warns every 5 s).
+    cycles = 1
+    client = Client()
+    graph = Graph(_params(cycles, pi_controller={'mode': 'pi'}), processes=False)
+    try:
+        graph.start()
+        collector = Collector(client, '', ('measurement', 'drive'))
+        client.wait_for_graph(graph, timeout=60.0)
+        end = int(round(cycles / F * RATE)) * DT_NS
+        run_lockstep(client, graph, end, collector, 300.0)
+        # And one for a step already taken, whatever the run's own timing gave.
+        pi = graph.composed['pi_controller']
+        before = dict(pi.guard.counts)
+        pi._on_feedforward(joint_state(0, ('feedforward',), effort=(1.0,)))
+        counts = dict(pi.guard.counts)
+    finally:
+        graph.stop()
+        client.close()
+    steps = int(round(cycles / F * RATE))
+    assert counts.get('stamp_not_after_last', 0) == 0, counts
+    assert set(counts) <= {'feedforward_unused'}, counts
+    # At most one unused feedforward per step (the compensator answers each once).
+    assert counts.get('feedforward_unused', 0) <= steps + 1, counts
+    assert counts['feedforward_unused'] == before.get('feedforward_unused', 0) + 1

@@ -177,6 +177,10 @@ class InputGuard:
             self.node.get_logger().warning(
                 f'refused input ({kind}, {self.counts[kind]} so far){more}')
 
+    def count(self, kind):
+        """Count an input dropped as expected (not a fault): no log line."""
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+
     def stamp(self, t_ns, last_ns):
         """Return True when t_ns may follow last_ns; count and refuse otherwise."""
         if last_ns is not None and t_ns <= last_ns:

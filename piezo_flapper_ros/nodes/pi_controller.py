@@ -21,6 +21,8 @@ from ..core.pi import ANTIWINDUP, PIGains
 
 _G = PIGains()
 
+FEEDFORWARD_MODES = ('feedforward', 'pi_feedforward')
+
 SPECS = [
     Param('mode', 'pi_feedforward', 'Operating mode', '', 'Section 4.3, Fig. 41',
           choices=MODES),
@@ -169,13 +171,19 @@ class PIControllerNode(Node):
 
     def _on_feedforward(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
+        last = self.stepper.last_ns
+        if self.loop.mode not in FEEDFORWARD_MODES and last is not None and t_ns <= last:
+            # pi / open_loop step without it, so the compensator's answer often comes
+            # after its step: expected, counted, not warned about (issue 21).
+            self.guard.count('feedforward_unused')
+            return
         v = self.guard.value(entry(msg, 'feedforward', 'effort'), MAX_VOLTAGE_V, 'feedforward')
         if math.isfinite(v) and self.guard.stamp(t_ns, self.stepper.last_ns):
             self.ffs[t_ns] = v
             self._try_step()
 
     def _try_step(self):
-        need_ff = self.loop.mode in ('feedforward', 'pi_feedforward')
+        need_ff = self.loop.mode in FEEDFORWARD_MODES
         for t_ns in sorted(self.meas):
             if t_ns not in self.meas:
                 continue    # dropped below as older than a step just taken
