@@ -86,6 +86,16 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1,
     return out
 
 
+def clock_remap(namespace):
+    """Return the remap rule that gives a namespaced actuator its own simulated clock.
+
+    The plant publishes the absolute /clock, the other nodes' time sources read it: two
+    actuators on one /clock interleave two plant times (issue 21). README gives users the
+    same rule for nodes started by hand.
+    """
+    return f'/clock:={namespace.rstrip("/")}/clock'
+
+
 def fastdds_profile():
     """Path of config/fastdds_profile.xml (0.1 s writer heartbeats: why in the file), or None.
 
@@ -132,6 +142,7 @@ class Graph:
             kwargs = {'context': self._ctx, 'parameter_overrides': params}
             if ns:
                 kwargs['namespace'] = ns
+                kwargs['cli_args'] = ['--ros-args', '-r', clock_remap(ns)]
             self.composed[name] = _node_class(name)(**kwargs)
         self._executor = make_executor(self._ctx)
         for node in self.composed.values():
@@ -165,7 +176,7 @@ class Graph:
         cmd = [sys.executable, '-m', f'piezo_flapper_ros.nodes.{name}', '--ros-args',
                '--params-file', pfile]
         if self.namespace:
-            cmd += ['-r', f'__ns:={self.namespace}']
+            cmd += ['-r', f'__ns:={self.namespace}', '-r', clock_remap(self.namespace)]
         # A runner killed by a timeout must not leave nodes spinning.
         cmd = die_with_parent(cmd)
         # Without a log folder the output still goes to a file: a node that dies says

@@ -354,3 +354,107 @@ def test_pi_mode_counts_the_unused_feedforward_without_refusing_it():
     # At most one unused feedforward per step (the compensator answers each once).
     assert counts.get('feedforward_unused', 0) <= steps + 1, counts
     assert counts['feedforward_unused'] == before.get('feedforward_unused', 0) + 1
+
+
+def test_second_actuator_started_later_leaves_the_first_alone():
+    # Issue 21: a second actuator started beside a running one (README: -r __ns:=/act2).
+    # Both plants published the absolute /clock, so the first actuator's nodes read the
+    # newcomer's clock, seconds behind their own samples, and refused those as stamped in
+    # the future. 1 kHz and feedforward mode (no PI: stable at that rate) keep the first
+    # actuator's run 3 s of plant time long at little CPU; the second starts once the
+    # first is more than MAX_FUTURE_NS (1 s) into its run.
+    from piezo_flapper_ros.nodes.common import MAX_FUTURE_NS
+    rate, f, cycles1, cycles2 = 1000.0, 1.0, 3, 1
+    dt_ns = int(round(1e9 / rate))
+
+    def params(cycles, amplitude):
+        return graph_parameters({
+            'reference_generator': {'amplitude': amplitude, 'offset': amplitude,
+                                    'frequency_hz': f, 'cycles': cycles},
+            'plant_simulator': {'duration_s': cycles / f},
+            'pi_controller': {'mode': 'feedforward'},
+            'hysteresis_analyzer': {'period_s': 1.0 / f}}, rate)
+
+    client = Client()
+    g1 = Graph(params(cycles1, STROKE / 2), processes=False)
+    g2 = Graph(params(cycles2, STROKE / 4), namespace='/act2', processes=False)
+    end1 = int(round(cycles1 / f * rate)) * dt_ns
+    end2 = int(round(cycles2 / f * rate)) * dt_ns
+    try:
+        g1.start()
+        c1 = Collector(client, '', ('measurement',), end_ns=end1)
+        client.wait_for_graph(g1, timeout=60.0)
+        assert client.spin_until(c1.matched, 30.0)
+        assert client.set_parameters('/plant_simulator', {'running': True})[0][0]
+        # Wait on the first run's own records, not on wall time.
+        late = MAX_FUTURE_NS + 200 * dt_ns
+        assert client.spin_until(lambda: c1.last_stamp_ns >= late, 300.0)
+        assert c1.last_stamp_ns < end1 - 200 * dt_ns, 'the first run ended too soon'
+        g2.start()
+        c2 = Collector(client, '/act2', ('measurement',), end_ns=end2)
+        client.wait_for_graph(g2, timeout=60.0)
+        assert client.spin_until(c2.matched, 30.0)
+        assert client.set_parameters('/act2/plant_simulator', {'running': True})[0][0]
+        assert client.spin_until(
+            lambda: c1.last_stamp_ns >= end1 and c2.last_stamp_ns >= end2, 300.0)
+        refused = {name: dict(g1.composed[name].guard.counts)
+                   for name in ('pi_controller', 'bouc_wen_compensator')}
+        plant1 = dict(g1.composed['plant_simulator'].counts)
+    finally:
+        g2.stop()
+        g1.stop()
+        client.close()
+    # The first actuator's nodes refused none of its samples as stamped in the future...
+    for name, counts in refused.items():
+        assert counts.get('stamp_in_future', 0) == 0, (name, counts)
+    # ...its plant never had to re-send a step nobody answered (the loop kept its pace)...
+    assert plant1['republished'] == 0, plant1
+    # ...and each run equals its in-process twin, every step present.
+    r1 = simulate(make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2,
+                                 frequency_hz=f, cycles=cycles1), rate, mode='feedforward')
+    r2 = simulate(make_reference('sine', amplitude=STROKE / 4, offset=STROKE / 4,
+                                 frequency_hz=f, cycles=cycles2), rate, mode='feedforward')
+    laser1, laser2 = _laser(c1), _laser(c2)
+    assert len(laser1) >= len(r1.laser) and len(laser2) >= len(r2.laser)
+    assert np.array_equal(laser1[:len(r1.laser)], r1.laser)
+    assert np.array_equal(laser2[:len(r2.laser)], r2.laser)
+
+
+def test_plant_and_nodes_name_a_shared_clock():
+    # Without the remap two plants publish one /clock: the plant says so once (an ERROR
+    # line), and a node's stamp_in_future refusal names the cause; with the remap README
+    # gives (-r /clock:=/act2/clock) each clock has its one plant and nothing is said.
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+
+    from piezo_flapper_ros.graph import clock_remap
+    from piezo_flapper_ros.nodes.common import shared_clock
+    from piezo_flapper_ros.nodes.plant_simulator import PlantSimulator
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    nodes = []
+    try:
+        first = PlantSimulator(context=ctx)
+        nodes.append(first)
+        same = PlantSimulator(context=ctx, namespace='/act2')
+        nodes.append(same)
+        own = PlantSimulator(context=ctx, namespace='/act3',
+                             cli_args=['--ros-args', '-r', clock_remap('/act3')])
+        nodes.append(own)
+        assert own.clock_pub.topic_name == '/act3/clock'
+        deadline = time.monotonic() + 30.0
+        while first.count_publishers('/clock') < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        why = shared_clock(first)
+        assert why.startswith('2 publishers on /clock: a second actuator'), why
+        assert '-r /clock:=<namespace>/clock' in why
+        assert shared_clock(own) == ''
+        first._check_clock()
+        assert first._clock_shared
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=ctx)

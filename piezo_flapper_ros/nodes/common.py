@@ -158,6 +158,20 @@ MAX_VOLTAGE_V = 1e3
 MAX_FUTURE_NS = 1_000_000_000
 
 
+def shared_clock(node, prefix=''):
+    """Return why this node's clock topic is not one plant's ('' when it is).
+
+    Two plants on one clock topic interleave two plant times: each actuator's nodes then
+    refuse their own samples as stamped in the future (issue 21). The plant counts itself.
+    """
+    topic = node.resolve_topic_name('/clock')
+    n = node.count_publishers(topic)
+    if n <= 1:
+        return ''
+    return (f'{prefix}{n} publishers on {topic}: a second actuator shares this clock; '
+            'start every node of each actuator with -r /clock:=<namespace>/clock')
+
+
 class InputGuard:
     """Count what a node refuses, by kind, and log each kind at most every few seconds."""
 
@@ -173,6 +187,8 @@ class InputGuard:
         now = time.monotonic()
         if now - self._last_log.get(kind, -math.inf) >= self._period:
             self._last_log[kind] = now
+            # A callable detail costs only when logged (e.g. a graph query).
+            detail = detail() if callable(detail) else detail
             more = f': {detail}' if detail else ''
             self.node.get_logger().warning(
                 f'refused input ({kind}, {self.counts[kind]} so far){more}')
@@ -190,7 +206,8 @@ class InputGuard:
         # starts: the bound holds from the first message on.
         now = self.node.get_clock().now().nanoseconds
         if t_ns > now + MAX_FUTURE_NS:
-            self.reject('stamp_in_future', f'{t_ns * 1e-9:.6f} s vs clock {now * 1e-9:.6f} s')
+            self.reject('stamp_in_future', lambda: f'{t_ns * 1e-9:.6f} s vs clock '
+                        f'{now * 1e-9:.6f} s' + shared_clock(self.node, '; '))
             return False
         return True
 

@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 
 from .common import (entry, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      lockstep_subscription, ns_to_stamp, Param, ParameterSet,
-                     REALTIME_RATE_HZ, run_node, RUN_TIME, stamp_to_ns)
+                     REALTIME_RATE_HZ, run_node, RUN_TIME, shared_clock, stamp_to_ns)
 from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
@@ -167,6 +167,8 @@ MEASUREMENT_NAMES = ('strain_gauge', 'laser', 'charge_drive', RUN_TIME)
 APPLIED_NAMES = ('drive', 'sample')
 # Real-time figures (latency, tick lag) are percentiles over this many recent samples.
 _WINDOW = 5000
+# Lockstep: look for a second publisher on the clock topic this often (wall time, s).
+CLOCK_CHECK_PERIOD_S = 1.0
 
 
 def control_rate(values):
@@ -247,6 +249,8 @@ class PlantSimulator(Node):
         self._fault_k = None
         self._last_command_wall = _monotonic()
         self._next_diag = 0.0
+        self._next_clock_check = 0.0
+        self._clock_shared = False
         if self.lockstep:
             # Wall-clock poll: start once the graph is up, re-publish if a step stalls.
             self.create_timer(0.01, self._lockstep_poll)
@@ -316,6 +320,10 @@ class PlantSimulator(Node):
         return d > 0.0 and self.k * self.dt >= d - 1e-12
 
     def _lockstep_poll(self):
+        now = _monotonic()
+        if now >= self._next_clock_check:
+            self._next_clock_check = now + CLOCK_CHECK_PERIOD_S
+            self._check_clock()
         if not self.params['running']:
             # A hold is no silence of the controller: the watchdog counts from the restart.
             self._step_wall = _monotonic()
@@ -347,6 +355,12 @@ class PlantSimulator(Node):
             self.counts['republished'] += 1
             self._publish_step(force_clock=True)
             self._last_progress = now
+
+    def _check_clock(self):
+        why = shared_clock(self)
+        if why and not self._clock_shared:
+            self.get_logger().error(why)
+        self._clock_shared = bool(why)
 
     def _record_applied(self, t_ns, answered_ns, published=True):
         # What the amplifier got over [t_ns, t_ns + dt): the bag then shows each late or
