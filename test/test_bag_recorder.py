@@ -5,6 +5,7 @@ recorder's ~/status); none sleeps.
 """
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -357,3 +358,63 @@ def test_unclosed_mcap_reads_every_complete_chunk(tmp_path):
         with AnyReader([fixed]) as r:
             assert [decode_joint_state(raw)[0] for _, _, raw in r.messages()] == rows
             assert r.connections[0].digest == r.typestore.hash_rihs01(JS)
+
+
+def test_by_hand_recording_ends_with_the_reference(tmp_path):
+    # README's recipe for a run started by hand: the plant held (running:=false) and
+    # never stopping (duration_s 0), the recorder up, then running true. The reference's
+    # 3 cycles end at 0.3 s; the plant goes on with the reference held. Issue 21: the
+    # held output was counted as more cycles without a value, so the report said n/a.
+    f, cycles = 10.0, 3
+    period_ns = int(round(1e9 / f))
+    params = graph_parameters({'reference_generator': {'frequency_hz': f, 'cycles': cycles},
+                               'plant_simulator': {'duration_s': 0.0},
+                               'hysteresis_analyzer': {'period_s': 1.0 / f}}, RATE,
+                              # The test's subscription and the recorder; the recorder
+                              # alone subscribes to `reference`.
+                              listeners=2, reference_listeners=1)
+    client = Client()
+    graph = Graph(params)
+    live = []
+    seen = [-1]
+    rec = None
+    bag = tmp_path / 'by_hand'
+
+    def on_measurement(m):
+        seen[0] = max(seen[0], stamp_to_ns(m.header.stamp))
+
+    try:
+        client.node.create_subscription(JointState, 'measurement', on_measurement, KEEP_ALL)
+        client.node.create_subscription(JointState, 'analysis', live.append, KEEP_ALL)
+        graph.start()
+        client.wait_for_graph(graph, 60.0)
+        snap = snapshot_parameters(client, [graph.fq(n) for n in graph.nodes])
+        # No analysis settings in run_info: the analysis finds them as `analyze` does
+        # for a recorder node's bag (the parameter snapshot).
+        rec = BagRecorder(client.node, bag, parameters=snap)
+        assert client.set_parameters('/plant_simulator', {'running': True}) == [(True, '')]
+        # Two and a half periods of the hold, by the plant's own stamps.
+        hold_end = cycles * period_ns + 5 * period_ns // 2
+        node = graph.composed['hysteresis_analyzer']
+        analyzer = node.cycles
+        # The analyzer is no part of the loop: it may lag behind the plant.
+        assert client.spin_until(
+            lambda: seen[0] >= hold_end and analyzer.held_from is not None, 240.0), (
+                seen, analyzer.current_cycle, len(node.results), node.guard.counts)
+        held_from = analyzer.held_from
+        rec.close()
+    finally:
+        if rec is not None:
+            rec.close()
+        graph.stop()
+        client.close()
+    assert held_from == cycles
+    # The online analyzer published the reference's cycles and nothing for the hold.
+    assert sorted(int(m.position[0]) for m in live) == list(range(cycles))
+    report = analyze_bag(bag, tmp_path / 'report')
+    per = report['hysteresis_percent']['per_cycle']
+    assert len(per) == cycles and all(math.isfinite(v) for v in per), per
+    # A closed-loop 10 Hz run meets Table 5's 3 % (README: 0.40 % PI + compensator).
+    spec = {row['name'].split(' ')[0]: row for row in report['spec']}
+    assert spec['hysteresis_percent']['passed'], spec
+    assert report['online_analysis']['agrees'] is True

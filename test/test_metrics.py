@@ -333,6 +333,29 @@ def test_streaming_is_robust_to_odd_input_and_matches_batch():
     assert one == batch and many == batch
 
 
+@pytest.mark.parametrize('closed_loop', [True, False], ids=['ref', 'voltage_input'])
+def test_the_analysis_ends_where_the_reference_ends(closed_loop):
+    # Issue 21: a plant left running after its 5-cycle reference holds the last value;
+    # the held output is no cycle. Recorded by hand, 3 more periods of it came after.
+    ref, t, x, y = closed_loop_run(f=1.0, fs=1000.0, cycles=5)
+    t_held = 5.0 + np.arange(1, 3001) / 1000.0
+    t_all = np.concatenate([t, t_held])
+    x_all = ref.value(t_all)        # the generator holds its last value after 5 s
+    y_all = np.concatenate([y, np.full(t_held.size, y[-1])])
+    r = x_all if closed_loop else None
+    reference = m.analyze_cycles(t, x, y, ref.period, ref=None if r is None else x)
+    assert [c.index for c in reference] == [0, 1, 2, 3, 4]
+    batch = m.analyze_cycles(t_all, x_all, y_all, ref.period, ref=r)
+    stream = m.CycleAnalyzer(ref.period)
+    one = stream_all(stream, t_all, x_all, y_all, r)
+    many = stream_all(m.CycleAnalyzer(ref.period), t_all, x_all, y_all, r,
+                      chunks=[2500, 5001, 6500])
+    # The five waveform cycles, bit for bit, and nothing of the hold.
+    assert batch == one == many == reference
+    assert stream.held_from == 5
+    assert math.isfinite(m.inner_mean([c.hysteresis_percent for c in one]))
+
+
 def test_finish_only_reports_a_complete_cycle():
     ref, t, x, y = closed_loop_run(f=1.0, fs=1000.0)
     a = m.CycleAnalyzer(ref.period)

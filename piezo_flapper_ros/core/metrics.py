@@ -403,11 +403,28 @@ def analyze_cycles(t, x, y, period, ref=None, t0=0.0, cycles=None, grid_points=2
     period, t0, cycles = _check_cycle_args(period, t0, cycles)
     results = []
     for index, idx in split_cycles(t, period, cycles, t0):
+        if reference_held(x[idx], r[idx]):
+            break
         t_start = t0 + index * period
         results.append(_cycle_result(index, t_start, t_start + period,
                                      t[idx], x[idx], y[idx], r[idx], grid_points,
                                      samples_per_bin))
     return results
+
+
+def reference_held(x, ref):
+    """Return True when a cycle's reference never moves: the waveform is over and held.
+
+    A reference generator holds its last value after its cycles; the plant's output
+    after it is no cycle of the run (issue 21). The reference is ``ref`` where it has
+    finite values (closed loop), else the input ``x`` (an open-loop voltage reference).
+    """
+    ref = np.asarray(ref, dtype=float)
+    ref = ref[np.isfinite(ref)]
+    if ref.size == 0:
+        ref = np.asarray(x, dtype=float)
+        ref = ref[np.isfinite(ref)]
+    return ref.size > 1 and float(np.ptp(ref)) == 0.0
 
 
 def hysteresis_per_cycle(t, x, y, period, t0=0.0, cycles=None, grid_points=200,
@@ -430,7 +447,9 @@ class CycleAnalyzer:
     Parameters: ``period`` (s) of the reference, ``t0`` (s) the time cycle 0 starts,
     ``grid_points`` and ``samples_per_bin`` as in hysteresis_percent, ``cycles`` (optional)
     the number of cycles to analyse; later samples are ignored. Memory is one cycle of
-    samples (arrays that double when full), whatever the length of the run.
+    samples (arrays that double when full), whatever the length of the run. A complete
+    cycle whose reference does not move (reference_held) ends the analysis: ``held_from``
+    is its index, it and every later sample are not counted.
     """
 
     def __init__(self, period, t0=0.0, grid_points=200, cycles=None,
@@ -446,6 +465,9 @@ class CycleAnalyzer:
         self._n = 0
         self._k = 0
         self.results = []
+        # The first cycle whose reference did not move (reference_held): the analysis
+        # ends there, later samples are ignored. None while the waveform runs.
+        self.held_from = None
 
     @property
     def period(self):
@@ -478,6 +500,9 @@ class CycleAnalyzer:
         t_end = t_start + self._period
         if not _cycle_is_complete(t, t_start, t_end):
             return []
+        if reference_held(self._x[:n], self._r[:n]):
+            self.held_from = self._k
+            return []
         result = _cycle_result(self._k, t_start, t_end, t, self._x[:n], self._y[:n],
                                self._r[:n], self._grid_points, self._samples_per_bin)
         self.results.append(result)
@@ -485,7 +510,7 @@ class CycleAnalyzer:
 
     def add(self, t, x, y, ref=None):
         """Add one sample (t in s); return the cycles this sample completed."""
-        if not math.isfinite(t):
+        if not math.isfinite(t) or self.held_from is not None:
             return []
         k = math.floor((t - self._t0) / self._period)
         if k < self._k:
@@ -519,7 +544,7 @@ class CycleAnalyzer:
             r = np.asarray(ref, dtype=float).ravel()
             if r.size != t.size:
                 raise ValueError('ref must have the same length as t')
-        if t.size == 0:
+        if t.size == 0 or self.held_from is not None:
             return []
         k = np.full(t.size, -1, dtype=np.int64)
         fin = np.isfinite(t)
@@ -535,6 +560,8 @@ class CycleAnalyzer:
             if index > self._k:
                 done += self._close()
                 self._k = index
+                if self.held_from is not None:
+                    break
             if self._cycles is not None and index >= self._cycles:
                 continue
             n0 = self._n

@@ -62,6 +62,7 @@ class HysteresisAnalyzer(Node):
         self.inputs = {}
         self.refs = {}
         self.results = []
+        self.held_logged = False
         self.guard = InputGuard(self)
         self.pub = self.create_publisher(JointState, 'analysis', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
@@ -131,6 +132,11 @@ class HysteresisAnalyzer(Node):
                 t = (t_ns - self.t0_ns) * 1e-9 - self.params['start_s']
                 for res in self.cycles.add(t, x, y, r if math.isfinite(r) else None):
                     self._report(res, t_ns)
+                if self.cycles.held_from is not None and not self.held_logged:
+                    self.held_logged = True
+                    self.get_logger().info(
+                        f'the reference is held from cycle {self.cycles.held_from} on: '
+                        f'analysis ended after {len(self.results)} cycles')
         for k in [k for k in self.inputs if self.meas and k < min(self.meas)]:
             del self.inputs[k]
 
