@@ -22,6 +22,7 @@ executables = {
     'design_check': 'piezo_flapper_ros.design_check:main',
     'identify': 'piezo_flapper_ros.identify:main',
     'tune': 'piezo_flapper_ros.tune:main',
+    'load_params': 'piezo_flapper_ros.load_params:main',
     'hardware_bridge': 'piezo_flapper_ros.nodes.hardware_bridge:main',
     'target_emulator': 'piezo_flapper_ros.nodes.target_emulator:main',
 }

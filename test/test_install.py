@@ -151,6 +151,7 @@ def test_graph_finds_installed_fastdds_profile(prefix, tmp_path):
     ('analyze', ('no_bag',), 2),          # bad input: one line, exit 2 (docs)
     ('identify', ('no_bag', '--out', 'p.yaml'), 2),
     ('tune', ('--model', 'no_model.yaml', '--out', 'g.yaml'), 2),
+    ('load_params', ('no_params.yaml',), 2),
 ])
 def test_tools_run_elsewhere_without_ament_prefix_path(prefix, tmp_path, exe, args, code):
     r = _run_elsewhere(prefix, tmp_path, exe, *args)
