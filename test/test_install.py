@@ -36,10 +36,14 @@ def prefix(tmp_path_factory):
     src = build / 'src'
     skip = shutil.ignore_patterns('.venv', '.git', 'build', 'out', '__pycache__', '*.egg-info')
     shutil.copytree(ROOT, src, ignore=skip)
+    # --ignore-installed: with --prefix alone pip first uninstalls the copy in the
+    # running environment (.venv), which the tests after this one would then miss.
     r = subprocess.run([sys.executable, '-m', 'pip', 'install', '--no-deps', '--no-index',
-                        '--no-build-isolation', '--prefix', str(dest), str(src)],
+                        '--no-build-isolation', '--ignore-installed', '--prefix', str(dest),
+                        str(src)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert 'Uninstalling' not in r.stdout, r.stdout
     return dest
 
 
