@@ -159,3 +159,48 @@ def test_preview_error_on_a_sine_within_its_third_order_bound():
     assert err <= bound and err > 0.1 * bound
     # ...while not predicting is off by the whole period's travel, 0.063 a.
     assert np.abs(y - want)[2:].max() > 50 * bound
+
+
+@pytest.mark.parametrize('d_new', [0.55e-6, 0.65e-6])
+def test_a_live_d_change_is_bumpless_and_takes_effect(d_new):
+    # Issue 21: V = (y/g + h)/d stepped by ~3 V at the top of a 15 um sine when d went
+    # from Table 12's 0.602 to 0.55 / 0.65 um/V with h kept. rebase() moves h so the new
+    # model gives the held voltage for the current displacement (measured: a first step
+    # of 0.016-0.023 V against 0.019 V, the largest step of the unchanged run at 1 Hz).
+    p = P12
+    p2 = replace(p, d=d_new)
+    rate, f = 10000.0, 1.0
+    t = np.arange(int(3 * rate) + 1) / rate
+    y = 7.5e-6 - 7.5e-6 * np.cos(2 * np.pi * f * t)
+    k0 = int(1.5 * rate)            # cycle 1's top: the largest voltage, the largest jump
+    runs = {}
+    for how in ('unchanged', 'set_params', 'rebase'):
+        inv = InverseBoucWen(p, GAIN)
+        v = []
+        for k, yk in enumerate(y):
+            if k == k0 and how == 'set_params':
+                inv.set_params(p2)
+            elif k == k0 and how == 'rebase':
+                inv.rebase(p2, GAIN)
+            v.append(inv.step(yk))
+        runs[how] = np.array(v)
+    normal = np.max(np.abs(np.diff(runs['unchanged'])))
+    jump_kept_h = abs(runs['set_params'][k0] - runs['set_params'][k0 - 1])
+    jump = abs(runs['rebase'][k0] - runs['rebase'][k0 - 1])
+    assert jump_kept_h > 100 * normal                  # the bump the issue measured
+    # The new model's own increment for this step (its slope differs by d'/d).
+    assert jump <= normal * p.d / min(p.d, d_new) * 1.05
+    assert np.max(np.abs(np.diff(runs['rebase']))) <= jump_kept_h / 50
+    # The offset fades as the state forgets its start: within 0.5 % of the stroke's
+    # voltage (~50 V) of the switched model one and a half cycles later.
+    late = k0 + int(1.5 * rate) - 1
+    assert abs(runs['rebase'][late] - runs['set_params'][late]) < 0.25
+    # A, B or C alone: h is kept, as set_params does.
+    a = InverseBoucWen(p, GAIN)
+    b = InverseBoucWen(p, GAIN)
+    for yk in y[:k0]:
+        a.step(yk)
+        b.step(yk)
+    a.set_params(replace(p, A=1.1 * p.A))
+    b.rebase(replace(p, A=1.1 * p.A), GAIN)
+    assert math.isclose(a.h, b.h, rel_tol=1e-12, abs_tol=1e-18)

@@ -458,3 +458,36 @@ def test_plant_and_nodes_name_a_shared_clock():
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=ctx)
+
+
+def test_live_bouc_wen_d_change_gives_no_step_in_the_feedforward():
+    # Issue 21 measured a 1.21 V step in the drive when bouc_wen_d changed live; README
+    # promises none. The node is fed a 10 Hz sine reference by hand (no graph needed) and
+    # d goes from Table 12's 0.602 to 0.65 um/V at the sine's top (the largest voltage).
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from piezo_flapper_ros.nodes.bouc_wen_compensator import BoucWenCompensator
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = BoucWenCompensator(context=ctx)
+        steps = int(round(RATE / F))
+        k0 = steps // 2
+        ff = []
+        for k in range(steps):
+            if k == k0:
+                res = node.set_parameters([Parameter('bouc_wen_d', value=0.65e-6)])
+                assert res[0].successful, res[0].reason
+            y = STROKE / 2 - STROKE / 2 * math.cos(2 * math.pi * F * k / RATE)
+            node._on_reference(joint_state(k * DT_NS, ('reference',), (y,)))
+            ff.append(node.sent[k * DT_NS].effort[0])
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    dv = np.abs(np.diff(ff))
+    # The step at the change is within the run's own step-to-step changes (0.17 V at
+    # 10 Hz), not the 7.63 V of re-inverting with the old state (measured before).
+    assert dv[k0 - 1] <= 1.05 * np.max(np.delete(dv, k0 - 1)), (dv[k0 - 1], dv.max())

@@ -42,6 +42,22 @@ class InverseBoucWen:
             raise ValueError(problem)
         self.params = params
 
+    def rebase(self, params, stroke_gain):
+        """Swap the model and stroke gain live with no step in the voltage (bumpless).
+
+        V = (y/g + h)/d jumps when d or g changes at the same h. Instead h is moved so
+        the new model predicts, at the voltage held now, the displacement the old one
+        did: h' = d'·v − (g/g')·(d·v − h). The offset then fades as the Bouc-Wen state
+        forgets its start, over about 1/(B + |C|) volts of voltage travel (docs/model.md).
+        A change of A, B or C alone leaves h as it is.
+        """
+        y = self.model_output()
+        self.set_params(params)
+        if not (stroke_gain > 0.0 and math.isfinite(stroke_gain)):
+            raise ValueError('stroke_gain must be a positive finite number')
+        self.stroke_gain = float(stroke_gain)
+        self.h = params.d * self.v - y / self.stroke_gain
+
     def set_limits(self, stroke_gain, v_min, v_max):
         """Change the stroke gain and the voltage window live (the state carries over)."""
         self.stroke_gain = float(stroke_gain)

@@ -172,7 +172,8 @@ class BoucWenCompensator(Node):
             if any(n in changed for n in _SETTING_NAMES):
                 inv.set_settings(adaptive_settings(v))
         else:
-            inv.set_params(compensator_params(v))
+            # Bumpless: a new d or stroke_gain re-bases the state (no step in the drive).
+            inv.rebase(compensator_params(v), v['stroke_gain'])
         inv.set_limits(v['stroke_gain'], v['v_min'], v['v_max'])
         self.preview.lead = v['lead_periods']
 
