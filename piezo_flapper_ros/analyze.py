@@ -70,7 +70,7 @@ def _plots(report, data, out):
         marks = {'-3 dB': report['bandwidth_3db_hz'], '-90 deg': report['phase_90_hz'],
                  'resonance': report['resonance_hz']}
         made.append(plots.plot_bode(out / 'bode.png', b['f'], b['H'], b['coherence'],
-                                    b['phase_deg'], unit, marks))
+                                    b['phase_deg'], unit, marks, b.get('used')))
     return [os.path.basename(p) for p in made]
 
 
@@ -89,10 +89,7 @@ def report_markdown(report):
     ri = report['run_info']
     lines.append(f"Package {ri.get('package', '?')} {ri.get('version', '?')}, "
                  f"git {ri.get('git_revision') or 'unknown'}; {report['samples']} samples.")
-    s = report['settings']
-    lines += ['', f"Settings: input {s['input_signal']}, output {s['output_signal']}, "
-              f"sample rate {s['sample_rate_hz']:g} Hz, period {_fmt(s['period_s'])} s, "
-              f"t_step {s['t_step_s']:g} s.", '']
+    lines += ['', _settings_line(report), '']
     rows = []
     if report['kind'] in ('sine', 'triangle', 'ramp'):
         for key, label, scale, unit in (
@@ -109,9 +106,7 @@ def report_markdown(report):
         lines += rows
         online = report.get('online_analysis')
         if online:
-            lines += ['', f"Online analyzer: {online['cycles']} cycles, "
-                      + ('agrees' if online['agrees'] else 'DIFFERS')
-                      + f" (max relative difference {online['max_relative_difference']:.2g})."]
+            lines += ['', _online_line(online)]
     elif report['kind'] == 'step':
         lines += ['| figure | value |', '|---|---|',
                   f"| rise time | {_fmt(report['rise_time_s'], 1e3)} ms |",
@@ -123,6 +118,9 @@ def report_markdown(report):
                   f"| -3 dB bandwidth | {_fmt(report['bandwidth_3db_hz'])} Hz |",
                   f"| -90 deg crossing | {_fmt(report['phase_90_hz'])} Hz |",
                   f"| resonance | {_fmt(report['resonance_hz'])} Hz |"]
+        note = (report.get('chirp') or {}).get('note')
+        if note:
+            lines += ['', f'Resonance: {note}.']
     lines += _beyond_thesis_lines(report)
     lines += ['', '## Specification', '', '| criterion | limit | measured | passed | margin |',
               '|---|---|---|---|---|']
@@ -134,6 +132,44 @@ def report_markdown(report):
     if report['plots']:
         lines += ['', '## Plots', ''] + [f'![{p}]({p})' for p in report['plots']]
     return '\n'.join(lines) + '\n'
+
+
+def _settings_line(report):
+    """Return the settings that apply to this kind of run (issue 21: no chirp period)."""
+    s = report['settings']
+    rate = s['sample_rate_hz']
+    parts = [f"input {s['input_signal']}", f"output {s['output_signal']}",
+             f'sample rate {rate:g} Hz' if rate > 0.0 else 'every step analysed']
+    kind = report['kind']
+    if kind in ('sine', 'triangle', 'ramp'):
+        parts.append(f"period {_fmt(s['period_s'])} s")
+    elif kind == 'step':
+        parts.append(f"t_step {s['t_step_s']:g} s")
+    elif kind == 'chirp':
+        if s.get('f0_hz') is not None and s.get('f1_hz') is not None:
+            parts.append(f"sweep {s['f0_hz']:g}-{s['f1_hz']:g} Hz")
+        band = (report.get('chirp') or {}).get('band_hz')
+        parts.append(f'bins used {band[0]:.4g}-{band[1]:.4g} Hz with coherence >= 0.9'
+                     if band else 'bins used: coherence >= 0.9 (sweep band unknown)')
+    if s['start_s']:
+        parts.append(f"start_s {s['start_s']:g} s")
+    return 'Settings: ' + ', '.join(parts) + '.'
+
+
+def _online_line(online):
+    compared = online.get('compared', online['cycles'])
+    if compared == 0:
+        verdict = 'none of them in the offline analysis, nothing compared'
+    else:
+        verdict = (('agrees' if online['agrees'] else 'DIFFERS')
+                   + f" on {compared} (max relative difference "
+                   f"{online['max_relative_difference']:.2g})")
+    line = f"Online analyzer: {online['cycles']} cycles, {verdict}."
+    only = online.get('online_only') or []
+    if only:
+        line += (f" Cycle{'s' if len(only) > 1 else ''} {', '.join(map(str, only))}: online "
+                 'only (not complete in the bag: it joined mid-run).')
+    return line
 
 
 def _beyond_thesis_lines(report):

@@ -229,6 +229,52 @@ def test_wall_clock_origin_is_the_runs_first_sample_from_run_time(tmp_path):
         _analyze(tmp_path / 'held', {'start_s': -1.0})
 
 
+def test_online_figures_compare_on_the_cycles_the_bag_holds_whole(tmp_path):
+    # Issue 21: a bag that joined mid-run holds the online analyzer's figures of cycle 0
+    # but only part of its samples; the report said "DIFFERS" with a difference of 0.
+    msgs, t_ns, r, y = sine_run()
+    t, x, yy = grid(t_ns, r, y)
+    online = analyze_cycles(t, x, yy, 1.0 / F, ref=x)     # what the node published
+    closing = {c.index: int(round((c.t_end) * 1e9)) for c in online}
+    with_online = []
+    for topic, log, raw in msgs:
+        with_online.append((topic, log, raw))
+        stamp = decode_joint_state(raw)[0]
+        for c in online:
+            if topic == '/measurement' and stamp == closing[c.index]:
+                values = (c.index, c.hysteresis_percent, c.hysteresis_input_axis_percent,
+                          c.max_tracking_error, c.rms_tracking_error, c.peak_to_peak)
+                with_online.append(('/analysis', log, encode_joint_state(
+                    stamp, analysis.ONLINE_FIGURES, values)))
+    info = {'analysis': dict(SINE_INFO['analysis'], sim_time=True)}
+    topics = dict(TOPICS, **{'/analysis': JS})
+    # The recorder joined 30 ms into cycle 0.
+    late = [m for m in with_online if decode_joint_state(m[2])[0] >= 30_000_000]
+    write_bag(tmp_path / 'late', topics, late, info)
+    with open_bag(tmp_path / 'late') as bag:
+        rep, data = analysis.analyze(bag)
+    on = rep['online_analysis']
+    assert [c['index'] for c in rep['cycles']] == [1, 2, 3, 4]
+    assert on['cycles'] == 5 and on['compared'] == 4 and on['online_only'] == [0]
+    assert on['agrees'] is True and on['max_relative_difference'] == 0.0
+    line = [ln for ln in cli.report_markdown(rep).splitlines() if ln.startswith('Online')]
+    assert line == ['Online analyzer: 5 cycles, agrees on 4 (max relative difference 0). '
+                    'Cycle 0: online only (not complete in the bag: it joined mid-run).']
+    # A real difference still shows: cycle 2's figure off by 1e-6 relative.
+    bad = []
+    for topic, log, raw in late:
+        if topic == '/analysis':
+            stamp, names, pos, eff = decode_joint_state(raw)
+            if pos[0] == 2:
+                pos = (pos[0], pos[1] * (1 + 1e-6)) + tuple(pos[2:])
+            raw = encode_joint_state(stamp, names, pos, eff)
+        bad.append((topic, log, raw))
+    write_bag(tmp_path / 'bad', topics, bad, info)
+    rep = _analyze(tmp_path / 'bad')
+    assert rep['online_analysis']['agrees'] is False
+    assert rep['online_analysis']['max_relative_difference'] == pytest.approx(1e-6, rel=1e-3)
+
+
 def _write(path, msgs, info=SINE_INFO):
     return write_bag(path, TOPICS, msgs, info)
 
@@ -326,6 +372,52 @@ def test_chirp_report_of_a_second_order_system(tmp_path):
     spec = {row['name'].split()[0]: row for row in rep['spec']}
     assert spec['bandwidth_3db_hz']['passed'] and spec['phase_90_hz']['passed']
     assert not spec['resonance_hz']['passed']
+
+
+def test_quick_chirp_reports_no_resonance_from_outside_its_band(tmp_path):
+    # Issue 21: section44_chirp_quick (1-300 Hz in 2 s, PI at 10 kHz) reported an 11 Hz
+    # "resonance" of 1.8 dB, failing Table 5, and drew bins up to 5 kHz at +150 dB. The
+    # run is the core loop (bit-identical to the graph's, README); the bag holds what a
+    # recorder stores, the reference generator's f0/f1 in the parameter snapshot.
+    from piezo_flapper_ros.core.loop import simulate
+    from piezo_flapper_ros.core.signals import make_reference
+    ref = make_reference('chirp', amplitude=1e-6, offset=7.5e-6, f0_hz=1.0, f1_hz=300.0,
+                         duration=2.0, method='linear')
+    run = simulate(ref, RATE, mode='pi')
+    msgs = []
+    for k in range(run.t.size):
+        t_ns = int(round(run.t[k] * 1e9))
+        msgs.append(('/reference', START + 2 * k,
+                     encode_joint_state(t_ns, ('reference',), (run.reference[k],))))
+        msgs.append(('/measurement', START + 2 * k + 1,
+                     encode_joint_state(t_ns, ('strain_gauge', 'laser'),
+                                        (run.strain_gauge[k], run.laser[k]), (0.0, 0.0))))
+    info = {'analysis': {'kind': 'chirp', 'sample_rate_hz': 0.0},
+            'parameters': {'/reference_generator': {'kind': 'chirp', 'f0_hz': 1.0,
+                                                    'f1_hz': 300.0}}}
+    write_bag(tmp_path / 'b', TOPICS, msgs, info)
+    with open_bag(tmp_path / 'b') as bag:
+        rep, data = analysis.analyze(bag)
+    f, h, coh = frequency_response(run.reference, run.laser, RATE)
+    # 4 Hz bins (20001 samples, nperseg 2500): the sweep's band less two bins each end.
+    assert rep['chirp']['band_hz'] == [9.0, 292.0]
+    used = data['bode']['used']
+    assert f[used].min() == 12.0 and f[used].max() == 292.0
+    assert np.all(coh[used] >= 0.9)
+    # All bins: the biased 4 Hz bin (-1.4 dB, the start transient) makes the peak.
+    assert 10.0 < analysis.resonance_hz(f, h, coherence=coh)[0] < 12.0
+    assert rep['resonance_hz'] is None
+    # Said, but not as a problem of the run: experiment.evaluate_checks reads `problems`.
+    assert rep['chirp']['note'].startswith('no resonance up to 292 Hz')
+    assert rep['problems'] == []
+    # -3 dB from the lowest coherent bin, as before, up to the band's top: 247.7 Hz,
+    # Table 7's > 150 Hz met, as the campaign's check says.
+    below = (coh >= 0.9) & (f > 0.0) & (f <= 292.0)
+    assert rep['bandwidth_3db_hz'] == bandwidth_3db_hz(f[below], h[below])
+    assert 150.0 < rep['bandwidth_3db_hz'] < 292.0
+    # The plot shows no bin outside the band (the +150 dB ones were above 300 Hz).
+    assert np.all(np.abs(20 * np.log10(np.abs(h[used]))) < 10.0)
+    assert np.all(np.isnan(data['bode']['phase_deg'][~used]))
 
 
 # ----------------------------------------------------------------------------- settings
@@ -569,3 +661,25 @@ def test_drive_status_and_final_estimate_become_numbers_checks_can_test(tmp_path
                               {'metric': 'estimate_count', 'min': 1}], rep)
     assert [c['passed'] for c in checks] == [True, False, True]
     assert '| last drive mode | charge |' in cli.report_markdown(rep)
+
+
+@pytest.mark.parametrize('kind,settings,want', [
+    ('sine', {'period_s': 0.1}, 'Settings: input reference, output laser, sample rate '
+     '1000 Hz, period 0.1 s.'),
+    ('step', {'t_step_s': 0.01, 'sample_rate_hz': 0.0}, 'Settings: input reference, '
+     'output laser, every step analysed, t_step 0.01 s.'),
+    ('chirp', {'sample_rate_hz': 0.0, 'f0_hz': 1.0, 'f1_hz': 300.0, 'start_s': 0.5},
+     'Settings: input reference, output laser, every step analysed, sweep 1-300 Hz, '
+     'bins used 9-292 Hz with coherence >= 0.9, start_s 0.5 s.'),
+])
+def test_report_md_prints_only_the_settings_that_apply(kind, settings, want):
+    # Issue 21: a chirp's report.md printed a period and a t_step that do not apply.
+    rep = analysis.empty_report()
+    rep['kind'] = kind
+    rep['settings'] = dict(input_signal='reference', output_signal='laser',
+                           sample_rate_hz=1000.0, period_s=None, t_step_s=0.0,
+                           start_s=0.0, f0_hz=None, f1_hz=None)
+    rep['settings'].update(settings)
+    if kind == 'chirp':
+        rep['chirp'] = {'band_hz': [9.0, 292.0]}
+    assert cli._settings_line(rep) == want

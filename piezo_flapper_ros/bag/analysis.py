@@ -13,7 +13,8 @@ beyond 1 mm is refused as online. Which analysis applies comes from the referenc
   code), memory one cycle; the report's means are over the inner cycles.
 - step: core.metrics.step_info on the output against t_step.
 - chirp: core.metrics.frequency_response from the input to the output, its -3 dB
-  bandwidth, -90 degree crossing and resonance (coherence >= 0.9 bins).
+  bandwidth, -90 degree crossing and resonance (coherence >= 0.9 bins inside the
+  sweep's f0-f1 band, chirp_band).
 
 Beyond the thesis (issue 10), and only when the bag has them: the plant's last
 `diagnostics` status with a drive_mode (amplifier_mode auto or a rate-dependent plant)
@@ -93,6 +94,8 @@ class Settings:
     namespace: str = ''
     sim_time: bool = False
     close_last_cycle: bool = False
+    f0_hz: float = None
+    f1_hz: float = None
     sources: dict = field(default_factory=dict)
 
     @property
@@ -169,6 +172,8 @@ def resolve_settings(run_info, events=None, overrides=None, namespace=''):
         unit=pick('unit', reference_key='unit', default='m'),
         sim_time=bool(pick('sim_time', 'use_sim_time', default=False)),
         namespace=ns, close_last_cycle=bool(overrides.get('close_last_cycle', False)),
+        f0_hz=_opt_float(pick('f0_hz', reference_key='f0_hz')) if kind == 'chirp' else None,
+        f1_hz=_opt_float(pick('f1_hz', reference_key='f1_hz')) if kind == 'chirp' else None,
         sources=sources)
     if s.input_signal not in INPUTS:
         raise AnalysisError(f'input_signal {s.input_signal!r} is not one of {", ".join(INPUTS)}')
@@ -183,6 +188,25 @@ def resolve_settings(run_info, events=None, overrides=None, namespace=''):
     if not (math.isfinite(s.start_s) and s.start_s >= 0.0):
         raise AnalysisError(f'start_s must be finite and >= 0, got {s.start_s!r}')
     return s
+
+
+def _opt_float(v):
+    return None if v is None else float(v)
+
+
+def chirp_band(settings, df):
+    """Return the (lo, hi) Hz a chirp excites, its edges two bins in, or None if unknown.
+
+    Outside the sweep the input has no power and H1 is noise over noise (+150 dB bins at
+    5 kHz); near its ends a Welch segment sees only part of the sweep (and the start
+    transient), which biased the quick 1-300 Hz chirp's 4 Hz bin by -1.4 dB and made a
+    1.8 dB "resonance" at 11 Hz of the plateau behind it (issue 21; the 0.1-100 Hz
+    chirp's: 5.5 dB at 0.6 Hz). Two bins are the Hann window's half main lobe.
+    """
+    if settings.f0_hz is None or settings.f1_hz is None:
+        return None
+    lo, hi = sorted((float(settings.f0_hz), float(settings.f1_hz)))
+    return lo + 2.0 * df, hi - 2.0 * df
 
 
 def _parameter_value(v):
@@ -561,17 +585,27 @@ def _figure(values):
 
 
 def _compare_online(online, results):
-    """How the offline per-cycle figures compare with the online `analysis` messages."""
+    """How the offline per-cycle figures compare with the online `analysis` messages.
+
+    Only the cycles both have are compared: a bag that joined mid-run holds the online
+    figures of a cycle it has only part of the samples of (issue 21: that read as
+    "DIFFERS" with a difference of 0). ``online_only`` lists those cycles; ``agrees``
+    needs at least one compared cycle, each within 1e-9.
+    """
     by_index = {r.index: r for r in results}
     worst = 0.0
-    agrees = bool(online)
+    agrees = True
     rows = []
+    compared = 0
+    online_only = []
     for msg in online:
         rows.append({k: msg.get(k) for k in ONLINE_FIGURES})
-        r = by_index.get(int(msg.get('cycle', -1)))
+        index = int(msg.get('cycle', -1))
+        r = by_index.get(index)
         if r is None:
-            agrees = False
+            online_only.append(index)
             continue
+        compared += 1
         for key in ONLINE_FIGURES[1:]:
             a, b = float(msg.get(key, math.nan)), float(getattr(r, key))
             if math.isnan(a) and math.isnan(b):
@@ -580,7 +614,8 @@ def _compare_online(online, results):
             worst = max(worst, diff)
             if not diff <= 1e-9:
                 agrees = False
-    return {'cycles': len(online), 'agrees': agrees, 'max_relative_difference': worst,
+    return {'cycles': len(online), 'compared': compared, 'online_only': online_only,
+            'agrees': agrees and compared > 0, 'max_relative_difference': worst,
             'per_cycle': rows}
 
 
@@ -711,12 +746,36 @@ def analyze(bag, overrides=None):
             report['problems'].append(f'chirp: only {t.size} samples')
         else:
             f, h, coh = frequency_response(x, y, fs)
-            report['bandwidth_3db_hz'] = bandwidth_3db_hz(f, h, coherence=coh)
-            report['phase_90_hz'] = phase_crossing_hz(f, h, -90.0, coherence=coh)
-            report['resonance_hz'], report['resonance_peak_db'] = resonance_hz(
-                f, h, coherence=coh)
-            data['bode'] = {'f': f, 'H': h, 'coherence': coh,
-                            'phase_deg': phase_deg(h) if f.size else f}
+            band = chirp_band(settings, f[1] - f[0]) if f.size > 1 else None
+            coherent = (coh >= 0.9) & (f > 0.0)
+            below = coherent if band is None else coherent & (f <= band[1])
+            used = below if band is None else below & (f >= band[0])
+            # -3 dB and -90 deg: from the lowest coherent bin, as before (the reference
+            # level), up to the sweep's top. The resonance, a peak among its neighbours,
+            # only inside the band: the edge bins made the spurious one.
+            fs_, hs_ = f[below], h[below]
+            report['bandwidth_3db_hz'] = bandwidth_3db_hz(fs_, hs_)
+            report['phase_90_hz'] = phase_crossing_hz(fs_, hs_, -90.0)
+            fb, hb = f[used], h[used]
+            report['resonance_hz'], report['resonance_peak_db'] = resonance_hz(fb, hb)
+            report['chirp'] = {'band_hz': None if band is None else list(band),
+                               'bins_used': int(used.sum()), 'bins': int(f.size),
+                               'note': None}
+            top = float(fb[-1]) if fb.size else math.nan
+            if not math.isfinite(report['resonance_hz']) \
+                    and not top > thesis.SPEC_RESONANCE_HZ:
+                # Not a problem of the run (experiment.evaluate_checks reads `problems`):
+                # the sweep is too low to show it.
+                report['chirp']['note'] = (
+                    f'no resonance up to {top:.4g} Hz, the highest bin used: Table 5 '
+                    f'asks > {thesis.SPEC_RESONANCE_HZ:g} Hz, beyond this sweep (not '
+                    'measured = failed)')
+            # Unwrapped over the bins used only, as phase_crossing_hz does.
+            phase = np.full(f.size, math.nan)
+            if fb.size:
+                phase[used] = phase_deg(hb)
+            data['bode'] = {'f': f, 'H': h, 'coherence': coh, 'used': used,
+                            'phase_deg': phase}
     report['spec'] = _spec_rows(settings.kind, report)
     # Only runs that have them get these keys: every other report stays as it was.
     report.update(status.report())

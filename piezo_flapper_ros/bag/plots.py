@@ -157,16 +157,22 @@ def _first_crossing(t, z, level):
     return float(t[i - 1] + (level - z[i - 1]) / (z[i] - z[i - 1]) * (t[i] - t[i - 1]))
 
 
-def plot_bode(path, f, h, coherence, phase, unit, marks):
-    """Bode magnitude and phase with the coherence below; ``marks`` {label: Hz} drawn."""
+def plot_bode(path, f, h, coherence, phase, unit, marks, used=None):
+    """Bode magnitude and phase with the coherence below; ``marks`` {label: Hz} drawn.
+
+    ``used`` (bool per bin): magnitude and phase only of the bins the figures used (in
+    the chirp's band, coherent); the coherence of every bin.
+    """
     ok = f > 0.0
-    f, h, coherence, phase = f[ok], h[ok], coherence[ok], phase[ok]
+    used = ok if used is None else (np.asarray(used, dtype=bool) & ok)
+    fu, hu, pu = f[used], h[used], phase[used]
+    f, coherence = f[ok], coherence[ok]
     fig = Figure(figsize=(8, 7.5))
     axes = fig.subplots(3, 1, sharex=True)
     with np.errstate(divide='ignore'):
-        axes[0].semilogx(f, 20.0 * np.log10(np.abs(h)), color=ASC, lw=1.0)
+        axes[0].semilogx(fu, 20.0 * np.log10(np.abs(hu)), color=ASC, lw=1.0)
     axes[0].set_ylabel('magnitude (dB, m/m)' if unit == 'm' else 'magnitude (dB, m/V)')
-    axes[1].semilogx(f, phase, color=ASC, lw=1.0)
+    axes[1].semilogx(fu, pu, color=ASC, lw=1.0)
     axes[1].set_ylabel('phase (degrees)')
     axes[2].semilogx(f, coherence, color='0.3', lw=1.0)
     axes[2].axhline(0.9, color=DESC, lw=0.8, ls='--', label='0.9 (bins used)')
