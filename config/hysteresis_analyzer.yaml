@@ -19,3 +19,5 @@
     tracking_limit_m: 0.0
     # Largest peak-to-peak stroke allowed [m]; Table 5: +-15 um
     stroke_limit_m: 2.9999999999999997e-05
+    # Log a cycle over a limit at most this often, wall time, with the count since the last line (0: never; the WARN status goes on `diagnostics` for every such cycle either way) [s]
+    warn_period_s: 5.0

@@ -6,8 +6,10 @@ Runs every scenario of config/scenarios/ (the quick subset, `quick: true`, by de
 all of them with --full) through `experiment`, each recorded and analysed in its own
 sub-folder, then writes campaign.md and campaign.json: for each thesis figure the
 thesis value, ours, the difference and the verdict of each check, and an index of
-the plots. Progress goes to the terminal (one updating line) or, when the output is
-not a terminal, as plain lines.
+the plots. Progress goes to the terminal from the first second (one updating line) or,
+when the output is not a terminal, as plain lines: one as each run starts, one every
+30 s while it runs, one with its verdict. The time left counts a fixed cost per run and
+a cost per step, both measured on the runs done.
 """
 
 import argparse
@@ -32,39 +34,96 @@ def select(paths, full):
 
 
 class Progress:
-    """One updating status line on a terminal; plain lines elsewhere."""
+    """One updating status line on a terminal; a plain line every `plain_period_s` elsewhere.
 
-    def __init__(self, total_steps, stream=sys.stdout):
+    The time left is modelled as a fixed cost per run (starting the graph, waiting for
+    it, analysing the bag) plus a cost per lockstep step, each measured on the runs done
+    so far. Steps alone ran short (issue 21): a run's fixed ~5-10 s were spread over its
+    steps, and the later runs of the quick subset have fewer.
+    """
+
+    def __init__(self, total_steps, total_runs=1, stream=sys.stdout, clock=time.monotonic,
+                 plain_period_s=30.0):
         self.stream = stream
         self.tty = stream.isatty()
+        self.clock = clock
         self.total = max(1, total_steps)
+        self.runs = max(1, total_runs)
         self.done_steps = 0
-        self.t0 = time.monotonic()
+        self.done_runs = 0
+        self.t0 = clock()
+        self.plain_period_s = plain_period_s
+        self._last_plain = self.t0
+        self._run_t0 = None
+        self._step_t0 = None        # wall time of the run's first progress call
+        self._step_t1 = None        # and of its latest
+        self._stepping_s = 0.0      # wall time of the stepping of the runs done
+        self._overhead_s = 0.0      # the rest of their wall time
 
     def eta(self, current_steps):
-        elapsed = time.monotonic() - self.t0
+        """Seconds left, nan while nothing is measured yet."""
         done = self.done_steps + current_steps
-        if done <= 0:
+        stepping = self._stepping_s + self._current_stepping()
+        if done <= 0 or stepping <= 0.0:
             return math.nan
-        return elapsed / done * (self.total - done)
+        left = stepping / done * (self.total - done)
+        runs_left = self.runs - self.done_runs
+        if self.done_runs:
+            per_run = self._overhead_s / self.done_runs
+            # The run in progress has paid its start already, not its analysis: half.
+            left += per_run * (runs_left - (0.5 if self._step_t0 is not None else 0.0))
+        return max(0.0, left)
+
+    def _current_stepping(self):
+        if self._step_t0 is None:
+            return 0.0
+        return self._step_t1 - self._step_t0
+
+    def started(self, i, n, sc):
+        """Say at once which run starts (its graph takes seconds to come up)."""
+        self._run_t0 = self.clock()
+        self._step_t0 = self._step_t1 = None
+        line = f'[{i}/{n}] {sc.name}: starting the graph'
+        if self.tty:
+            self.stream.write('\r' + line[:120].ljust(120))
+        else:
+            self.stream.write(line + '\n')
+            self._last_plain = self._run_t0
+        self.stream.flush()
 
     def update(self, i, n, sc, t_sim, t_end, rate):
-        if not self.tty:
-            return
-        steps = t_sim * rate
-        eta = self.eta(steps)
+        now = self.clock()
+        if self._step_t0 is None:
+            self._step_t0 = now
+        self._step_t1 = now
+        eta = self.eta(t_sim * rate)
+        left = f'~{eta:.0f} s left' if math.isfinite(eta) else 'time left after the first run'
         line = (f'[{i}/{n}] {sc.name}: sim {t_sim:.3f}/{t_end:.3f} s, wall '
-                f'{time.monotonic() - self.t0:.0f} s, ~{eta:.0f} s left')
-        self.stream.write('\r' + line[:120].ljust(120))
+                f'{now - self.t0:.0f} s, {left}')
+        if self.tty:
+            self.stream.write('\r' + line[:120].ljust(120))
+        elif now - self._last_plain >= self.plain_period_s:
+            self._last_plain = now
+            self.stream.write(line + '\n')
+        else:
+            return
         self.stream.flush()
 
     def finished(self, i, n, report):
+        now = self.clock()
+        stepping = self._current_stepping()
+        if self._run_t0 is not None:
+            self._overhead_s += max(0.0, now - self._run_t0 - stepping)
+        self._stepping_s += stepping
+        self._step_t0 = self._step_t1 = None
         self.done_steps += report['steps']
+        self.done_runs += 1
         line = f'[{i}/{n}] ' + experiment.summary_line(report)
         eta = self.eta(0)
         if self.tty:
             self.stream.write('\r' + ' ' * 120 + '\r')
-        self.stream.write(line + (f'; ~{eta:.0f} s left' if i < n else '') + '\n')
+        self.stream.write(line + (f'; ~{eta:.0f} s left' if i < n and math.isfinite(eta)
+                                  else '') + '\n')
         self.stream.flush()
 
 
@@ -161,11 +220,15 @@ def main(argv=None):
     for s in chosen:
         _, _, ref = experiment.prepare(s)
         total += int(round(ref.duration * s.control_rate_hz))
-    progress = Progress(total)
+    progress = Progress(total, len(chosen))
+    print(f"campaign: {len(chosen)} {'runs' if len(chosen) > 1 else 'run'} "
+          f"({'full' if args.full else 'quick subset' if not args.only else 'chosen'}), "
+          f'{total:,} lockstep steps; output in {args.out}', flush=True)
     reports = []
     t0 = time.monotonic()
     for i, s in enumerate(chosen, 1):
         _, _, ref = experiment.prepare(s)
+        progress.started(i, len(chosen), s)
 
         def on_progress(t, i=i, s=s, ref=ref):
             progress.update(i, len(chosen), s, t, ref.duration, s.control_rate_hz)

@@ -49,6 +49,9 @@ def prepare(sc):
     plant.setdefault('duration_s', start + float(ref.duration))
     analyzer = nodes.setdefault('hysteresis_analyzer', {})
     analyzer.setdefault('start_s', start)
+    # The runner prints the scenario's own checks: a run meant to exceed Table 5's 3 %
+    # would otherwise log a WARN per cycle (the WARN status is in the bag either way).
+    analyzer.setdefault('warn_period_s', 0.0)
     if ref.period is not None:
         analyzer.setdefault('period_s', float(ref.period))
     else:

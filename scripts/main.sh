@@ -3,7 +3,11 @@
 # the node graph on the simulator, each run recorded as a bag and analysed.
 # Extra arguments go to the campaign (e.g. --full, --processes, --out DIR).
 set -euo pipefail
+# Progress from the first second (issue 21): the venv step is silent for ~40 s otherwise.
+start=$SECONDS
+echo "main.sh: setting up .venv (about 40 s with a warm pip cache; pip output: .venv/pip.log)"
 source "$(dirname "$0")/venv.sh"
+echo "main.sh: .venv ready after $((SECONDS - start)) s; starting the campaign"
 cd "$repo"
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42}
 export ROS_AUTOMATIC_DISCOVERY_RANGE=${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}

@@ -110,3 +110,77 @@ def test_a_bandwidth_beyond_the_sweep_counts_as_at_least_its_top():
                                              'problems': ['no coherent bins']}, 100.0)
     short = experiment.evaluate_checks(check, {'bandwidth_3db_hz': None, 'problems': []}, 50.0)
     assert not bad[0]['passed'] and not short[0]['passed']
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+class _Stream:
+    def __init__(self, tty):
+        self.tty, self.text = tty, ''
+
+    def isatty(self):
+        return self.tty
+
+    def write(self, s):
+        self.text += s
+
+    def flush(self):
+        pass
+
+
+def _scenario(name):
+    return scn.load(os.path.join(SCENARIOS, name + '.yaml'))
+
+
+def _report(name, steps):
+    return {'scenario': name, 'steps': steps, 'wall_time_s': 0.0, 'checks': []}
+
+
+def test_time_left_counts_each_runs_fixed_cost():
+    # Issue 21: the estimate ran short. Three runs of 10 s fixed cost (graph start, bag
+    # analysis) and 1 ms per step: 20000, 5000 and 5000 steps, 90 s in all.
+    clock, out = _Clock(), _Stream(tty=False)
+    p = campaign.Progress(30000, 3, stream=out, clock=clock)
+    sc = _scenario('section44_step')
+    p.started(1, 3, sc)
+    assert 'starting the graph' in out.text
+    clock.t = 5.0                    # the graph is up: stepping starts
+    p.update(1, 3, sc, 0.0, 2.0, 10000.0)
+    clock.t = 25.0                   # 20000 steps later
+    p.update(1, 3, sc, 2.0, 2.0, 10000.0)
+    clock.t = 30.0                   # analysed
+    p.finished(1, 3, _report('a', 20000))
+    # Left: two runs of 10 s + 10000 steps of 1 ms = 30 s, exactly.
+    assert p.eta(0) == pytest.approx(30.0)
+    # The old estimate, elapsed / steps done x steps left: 30 / 20000 x 10000 = 15 s.
+    assert out.text.rstrip().endswith('~30 s left')
+
+
+def test_progress_shows_from_the_first_second_without_flooding():
+    clock, out = _Clock(), _Stream(tty=False)
+    p = campaign.Progress(10000, 1, stream=out, clock=clock, plain_period_s=30.0)
+    sc = _scenario('section44_step')
+    p.started(1, 1, sc)
+    assert out.text == '[1/1] section44_step: starting the graph\n'
+    # Twice a second for 100 s: a plain line every 30 s only, 3 of 200 calls.
+    for k in range(200):
+        clock.t = 0.5 * k
+        p.update(1, 1, sc, 0.5 * k / 100.0, 0.5, 10000.0)
+    assert out.text.count('\n') == 1 + 3
+    tty = _Stream(tty=True)
+    q = campaign.Progress(10000, 1, stream=tty, clock=clock)
+    q.started(1, 1, sc)
+    assert tty.text.startswith('\r[1/1] section44_step: starting the graph')
+
+
+def test_experiment_keeps_per_cycle_warnings_off_the_console():
+    # An open-loop Table 15 run is meant to exceed Table 5's 3 % (about 14 %): the runner
+    # prints its own checks, the analyzer logs none (its WARN status is in the bag).
+    nodes, _, _ = experiment.prepare(_scenario('table15_open_loop_sine_1hz'))
+    assert nodes['hysteresis_analyzer']['warn_period_s'] == 0.0

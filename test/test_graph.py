@@ -491,3 +491,49 @@ def test_live_bouc_wen_d_change_gives_no_step_in_the_feedforward():
     # The step at the change is within the run's own step-to-step changes (0.17 V at
     # 10 Hz), not the 7.63 V of re-inverting with the old state (measured before).
     assert dv[k0 - 1] <= 1.05 * np.max(np.delete(dv, k0 - 1)), (dv[k0 - 1], dv.max())
+
+
+def test_analyzer_warns_of_cycles_over_a_limit_at_most_every_warn_period():
+    # Issue 21: 25 per-cycle WARN lines from a run meant to exceed 3 %. The first cycle
+    # over a limit is logged, then at most one line per warn_period_s with the count;
+    # warn_period_s 0 logs none. Each cycle's WARN status still goes on `diagnostics`.
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from piezo_flapper_ros.core.metrics import CycleResult
+    from piezo_flapper_ros.nodes.hysteresis_analyzer import HysteresisAnalyzer
+
+    class Log:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, text):
+            self.lines.append(text)
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        results = [CycleResult(index=k, t_start=k * 0.1, t_end=(k + 1) * 0.1,
+                               hysteresis_percent=14.0, hysteresis_input_axis_percent=14.0,
+                               max_tracking_error=0.0, rms_tracking_error=0.0,
+                               peak_to_peak=15e-6, n_samples=100) for k in range(25)]
+        logs = {}
+        for period in (5.0, 0.0):
+            node = HysteresisAnalyzer(context=ctx, parameter_overrides=[
+                Parameter('warn_period_s', value=period)])
+            log = logs[period] = Log()
+            node.get_logger = lambda log=log: log
+            statuses = []
+            node.diag_pub.publish = lambda arr, statuses=statuses: statuses.append(
+                arr.status[0].level)
+            for res in results:
+                node._report(res, int(res.t_end * 1e9))
+            node.destroy_node()
+            # Every cycle's diagnostics say WARN (rclpy gives the byte field as bytes).
+            assert [int.from_bytes(bytes(x), 'little') for x in statuses] == [1] * 25
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    # 25 cycles in well under 5 s of wall time: one line, the first cycle's.
+    assert logs[5.0].lines == ['cycle 0: hysteresis 14.00 % > 3.00 %']
+    assert logs[0.0].lines == []

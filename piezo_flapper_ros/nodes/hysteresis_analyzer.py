@@ -8,6 +8,7 @@ exceeded, with a logged warning).
 """
 
 import math
+import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
@@ -45,6 +46,9 @@ SPECS = [
           min=0.0, max=1e-3),
     Param('stroke_limit_m', 2.0 * thesis.SPEC_STROKE_M, 'Largest peak-to-peak stroke allowed',
           'm', 'Table 5: +-15 um', min=0.0, max=1e-3),
+    Param('warn_period_s', 5.0, 'Log a cycle over a limit at most this often, wall time, with '
+          'the count since the last line (0: never; the WARN status goes on `diagnostics` '
+          'for every such cycle either way)', 's', '', min=0.0, max=3600.0),
 ]
 
 
@@ -63,6 +67,8 @@ class HysteresisAnalyzer(Node):
         self.refs = {}
         self.results = []
         self.held_logged = False
+        self.over_limit = 0         # cycles over a limit not logged yet
+        self.last_warn = -math.inf
         self.guard = InputGuard(self)
         self.pub = self.create_publisher(JointState, 'analysis', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
@@ -165,7 +171,21 @@ class HysteresisAnalyzer(Node):
         arr.status = [st]
         self.diag_pub.publish(arr)
         if problems:
-            self.get_logger().warning(f'cycle {res.index}: ' + '; '.join(problems))
+            self._warn(res.index, problems)
+
+    def _warn(self, index, problems):
+        # A run meant to exceed a limit (open loop: ~14 %) must not fill the console with
+        # one line per cycle (issue 21): the first, then at most one per warn_period_s.
+        self.over_limit += 1
+        period = self.params['warn_period_s']
+        now = time.monotonic()
+        if period <= 0.0 or now - self.last_warn < period:
+            return
+        more = (f' ({self.over_limit} cycles over a limit since the last line)'
+                if self.over_limit > 1 else '')
+        self.get_logger().warning(f'cycle {index}: ' + '; '.join(problems) + more)
+        self.last_warn = now
+        self.over_limit = 0
 
 
 def main(args=None):
