@@ -277,8 +277,11 @@ def test_recorder_process_survives_signals(tmp_path, sig, storage):
             proc.wait(10.0)
         pub.close()
     if sig != 'SIGKILL':
-        assert proc.returncode == 0, proc.stderr.read()
+        err = proc.stderr.read()
+        assert proc.returncode == 0, err
         assert (out / 'metadata.yaml').exists()
+        # Issue 21: the recorder says where the bag is when it closes (N + /run_info).
+        assert f'bag closed: {out}, {N + 1} messages' in err, err
     else:
         assert proc.returncode == -signal.SIGKILL
         assert not (out / 'metadata.yaml').exists()

@@ -58,3 +58,31 @@ def test_param_set_values_have_the_declared_type():
         if got != want:
             problems.append(f'{where}: {name} {value} is typed {got}, declared {want}')
     assert not problems, problems
+
+
+def _row_names(row):
+    """Parameter names a README table row gives: `a`, `a/b/c` (a_A/B: a_A, a_B), `a_*`."""
+    names, prefixes = set(), []
+    for item in re.findall(r'`([^`]+)`', row):
+        first, *more = item.split('/')
+        names.add(first)
+        stem = re.match(r'(.*_)[A-Za-z0-9]+$', first)
+        for m in more:
+            names.add(m)
+            if stem:
+                names.add(stem.group(1) + m)
+        if first.endswith('*'):
+            prefixes.append(first[:-1])
+    return names, prefixes
+
+
+def test_readme_parameter_table_names_every_declared_parameter():
+    # Issue 21: lookahead_steps, clock_period_s and diagnostics_period_s were missing.
+    with open(DOCS[0]) as f:
+        rows = dict(re.findall(r'^\| (\w+) \| (.*) \|$', f.read(), re.M))
+    missing = []
+    for node, specs in _node_specs().items():
+        names, prefixes = _row_names(rows[node])
+        missing += [f'{node}.{s.name}' for s in specs if s.name not in names
+                    and not any(s.name.startswith(p) for p in prefixes)]
+    assert not missing, missing

@@ -116,6 +116,12 @@ class RecorderNode(Node):
         # Ctrl-C / SIGTERM end the spin; the bag is finished before the node goes.
         if self.recorder is not None:
             self.recorder.close()
+            st = self.recorder.status()
+            # Issue 21: say where the bag is, and what to do with it.
+            self.get_logger().info(
+                f"bag closed: {os.path.abspath(st['path'])}, {st['written']} messages "
+                f"(analyze {st['path']} --out {st['path']}_report)")
+            self.recorder = None
         super().destroy_node()
 
 
