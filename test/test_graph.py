@@ -16,6 +16,7 @@ from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import analyze_cycles, inner_mean
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.nodes.common import joint_state
 
 RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)
 DT_NS = 100_000
@@ -327,3 +328,215 @@ def test_two_namespaced_actuators_side_by_side(processes):
     assert np.array_equal(_laser(c1), r1.laser)
     assert np.array_equal(_laser(c2), r2.laser)
     assert not math.isclose(np.ptp(r1.laser), np.ptp(r2.laser), rel_tol=0.2)
+
+
+def test_pi_mode_counts_the_unused_feedforward_without_refusing_it():
+    # In pi mode the controller steps on measurement + reference; the compensator's
+    # feedforward for that step often comes after it. Not a fault (issue 21): counted as
+    # feedforward_unused, never as a refused stamp (which warns every 5 s).
+    cycles = 1
+    client = Client()
+    graph = Graph(_params(cycles, pi_controller={'mode': 'pi'}), processes=False)
+    try:
+        graph.start()
+        collector = Collector(client, '', ('measurement', 'drive'))
+        client.wait_for_graph(graph, timeout=60.0)
+        end = int(round(cycles / F * RATE)) * DT_NS
+        run_lockstep(client, graph, end, collector, 300.0)
+        # And one for a step already taken, whatever the run's own timing gave.
+        pi = graph.composed['pi_controller']
+        before = dict(pi.guard.counts)
+        pi._on_feedforward(joint_state(0, ('feedforward',), effort=(1.0,)))
+        counts = dict(pi.guard.counts)
+    finally:
+        graph.stop()
+        client.close()
+    steps = int(round(cycles / F * RATE))
+    assert counts.get('stamp_not_after_last', 0) == 0, counts
+    assert set(counts) <= {'feedforward_unused'}, counts
+    # At most one unused feedforward per step (the compensator answers each once).
+    assert counts.get('feedforward_unused', 0) <= steps + 1, counts
+    assert counts['feedforward_unused'] == before.get('feedforward_unused', 0) + 1
+
+
+def test_second_actuator_started_later_leaves_the_first_alone():
+    # Issue 21: a second actuator started beside a running one (README: -r __ns:=/act2).
+    # Both plants published the absolute /clock, so the first actuator's nodes read the
+    # newcomer's clock, seconds behind their own samples, and refused those as stamped in
+    # the future. 1 kHz and feedforward mode (no PI: stable at that rate) keep the first
+    # actuator's run 3 s of plant time long at little CPU; the second starts once the
+    # first is more than MAX_FUTURE_NS (1 s) into its run.
+    from piezo_flapper_ros.nodes.common import MAX_FUTURE_NS
+    rate, f, cycles1, cycles2 = 1000.0, 1.0, 3, 1
+    dt_ns = int(round(1e9 / rate))
+
+    def params(cycles, amplitude):
+        return graph_parameters({
+            'reference_generator': {'amplitude': amplitude, 'offset': amplitude,
+                                    'frequency_hz': f, 'cycles': cycles},
+            'plant_simulator': {'duration_s': cycles / f},
+            'pi_controller': {'mode': 'feedforward'},
+            'hysteresis_analyzer': {'period_s': 1.0 / f}}, rate)
+
+    client = Client()
+    g1 = Graph(params(cycles1, STROKE / 2), processes=False)
+    g2 = Graph(params(cycles2, STROKE / 4), namespace='/act2', processes=False)
+    end1 = int(round(cycles1 / f * rate)) * dt_ns
+    end2 = int(round(cycles2 / f * rate)) * dt_ns
+    try:
+        g1.start()
+        c1 = Collector(client, '', ('measurement',), end_ns=end1)
+        client.wait_for_graph(g1, timeout=60.0)
+        assert client.spin_until(c1.matched, 30.0)
+        assert client.set_parameters('/plant_simulator', {'running': True})[0][0]
+        # Wait on the first run's own records, not on wall time.
+        late = MAX_FUTURE_NS + 200 * dt_ns
+        assert client.spin_until(lambda: c1.last_stamp_ns >= late, 300.0)
+        assert c1.last_stamp_ns < end1 - 200 * dt_ns, 'the first run ended too soon'
+        g2.start()
+        c2 = Collector(client, '/act2', ('measurement',), end_ns=end2)
+        client.wait_for_graph(g2, timeout=60.0)
+        assert client.spin_until(c2.matched, 30.0)
+        assert client.set_parameters('/act2/plant_simulator', {'running': True})[0][0]
+        assert client.spin_until(
+            lambda: c1.last_stamp_ns >= end1 and c2.last_stamp_ns >= end2, 300.0)
+        refused = {name: dict(g1.composed[name].guard.counts)
+                   for name in ('pi_controller', 'bouc_wen_compensator')}
+        plant1 = dict(g1.composed['plant_simulator'].counts)
+    finally:
+        g2.stop()
+        g1.stop()
+        client.close()
+    # The first actuator's nodes refused none of its samples as stamped in the future...
+    for name, counts in refused.items():
+        assert counts.get('stamp_in_future', 0) == 0, (name, counts)
+    # ...its plant never had to re-send a step nobody answered (the loop kept its pace)...
+    assert plant1['republished'] == 0, plant1
+    # ...and each run equals its in-process twin, every step present.
+    r1 = simulate(make_reference('sine', amplitude=STROKE / 2, offset=STROKE / 2,
+                                 frequency_hz=f, cycles=cycles1), rate, mode='feedforward')
+    r2 = simulate(make_reference('sine', amplitude=STROKE / 4, offset=STROKE / 4,
+                                 frequency_hz=f, cycles=cycles2), rate, mode='feedforward')
+    laser1, laser2 = _laser(c1), _laser(c2)
+    assert len(laser1) >= len(r1.laser) and len(laser2) >= len(r2.laser)
+    assert np.array_equal(laser1[:len(r1.laser)], r1.laser)
+    assert np.array_equal(laser2[:len(r2.laser)], r2.laser)
+
+
+def test_plant_and_nodes_name_a_shared_clock():
+    # Without the remap two plants publish one /clock: the plant says so once (an ERROR
+    # line), and a node's stamp_in_future refusal names the cause; with the remap README
+    # gives (-r /clock:=/act2/clock) each clock has its one plant and nothing is said.
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+
+    from piezo_flapper_ros.graph import clock_remap
+    from piezo_flapper_ros.nodes.common import shared_clock
+    from piezo_flapper_ros.nodes.plant_simulator import PlantSimulator
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    nodes = []
+    try:
+        first = PlantSimulator(context=ctx)
+        nodes.append(first)
+        same = PlantSimulator(context=ctx, namespace='/act2')
+        nodes.append(same)
+        own = PlantSimulator(context=ctx, namespace='/act3',
+                             cli_args=['--ros-args', '-r', clock_remap('/act3')])
+        nodes.append(own)
+        assert own.clock_pub.topic_name == '/act3/clock'
+        deadline = time.monotonic() + 30.0
+        while first.count_publishers('/clock') < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        why = shared_clock(first)
+        assert why.startswith('2 publishers on /clock: a second actuator'), why
+        assert '-r /clock:=<namespace>/clock' in why
+        assert shared_clock(own) == ''
+        first._check_clock()
+        assert first._clock_shared
+    finally:
+        for n in nodes:
+            n.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_live_bouc_wen_d_change_gives_no_step_in_the_feedforward():
+    # Issue 21 measured a 1.21 V step in the drive when bouc_wen_d changed live; README
+    # promises none. The node is fed a 10 Hz sine reference by hand (no graph needed) and
+    # d goes from Table 12's 0.602 to 0.65 um/V at the sine's top (the largest voltage).
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from piezo_flapper_ros.nodes.bouc_wen_compensator import BoucWenCompensator
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        node = BoucWenCompensator(context=ctx)
+        steps = int(round(RATE / F))
+        k0 = steps // 2
+        ff = []
+        for k in range(steps):
+            if k == k0:
+                res = node.set_parameters([Parameter('bouc_wen_d', value=0.65e-6)])
+                assert res[0].successful, res[0].reason
+            y = STROKE / 2 - STROKE / 2 * math.cos(2 * math.pi * F * k / RATE)
+            node._on_reference(joint_state(k * DT_NS, ('reference',), (y,)))
+            ff.append(node.sent[k * DT_NS].effort[0])
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    dv = np.abs(np.diff(ff))
+    # The step at the change is within the run's own step-to-step changes (0.17 V at
+    # 10 Hz), not the 7.63 V of re-inverting with the old state (measured before).
+    assert dv[k0 - 1] <= 1.05 * np.max(np.delete(dv, k0 - 1)), (dv[k0 - 1], dv.max())
+
+
+def test_analyzer_warns_of_cycles_over_a_limit_at_most_every_warn_period():
+    # Issue 21: 25 per-cycle WARN lines from a run meant to exceed 3 %. The first cycle
+    # over a limit is logged, then at most one line per warn_period_s with the count;
+    # warn_period_s 0 logs none. Each cycle's WARN status still goes on `diagnostics`.
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from piezo_flapper_ros.core.metrics import CycleResult
+    from piezo_flapper_ros.nodes.hysteresis_analyzer import HysteresisAnalyzer
+
+    class Log:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, text):
+            self.lines.append(text)
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    try:
+        results = [CycleResult(index=k, t_start=k * 0.1, t_end=(k + 1) * 0.1,
+                               hysteresis_percent=14.0, hysteresis_input_axis_percent=14.0,
+                               max_tracking_error=0.0, rms_tracking_error=0.0,
+                               peak_to_peak=15e-6, n_samples=100) for k in range(25)]
+        logs = {}
+        for period in (5.0, 0.0):
+            node = HysteresisAnalyzer(context=ctx, parameter_overrides=[
+                Parameter('warn_period_s', value=period)])
+            log = logs[period] = Log()
+            node.get_logger = lambda log=log: log
+            statuses = []
+            node.diag_pub.publish = lambda arr, statuses=statuses: statuses.append(
+                arr.status[0].level)
+            for res in results:
+                node._report(res, int(res.t_end * 1e9))
+            node.destroy_node()
+            # Every cycle's diagnostics say WARN (rclpy gives the byte field as bytes).
+            assert [int.from_bytes(bytes(x), 'little') for x in statuses] == [1] * 25
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    # 25 cycles in well under 5 s of wall time: one line, the first cycle's.
+    assert logs[5.0].lines == ['cycle 0: hysteresis 14.00 % > 3.00 %']
+    assert logs[0.0].lines == []
