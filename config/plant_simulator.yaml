@@ -1,4 +1,5 @@
 # Parameters of plant_simulator with the thesis defaults (Temeltürk 2018). SI units.
+# bouc_wen_* is the bare APA (Table 12); the assembly terms below are what the flapper adds.
 # Load with: ros2 run piezo_flapper_ros plant_simulator --ros-args --params-file config/plant_simulator.yaml
 # Doubles must be written with a decimal point or exponent (1.0, not 1).
 /**:
@@ -66,6 +67,15 @@
     drive_select_min_dwell_s: 0.5
     # Largest stack-voltage change a voltage/charge hand-over adds per control step [V]; 0.1 um sensor noise (Section 3.7) / (d coupling lever)
     max_handover_step_v: 0.3026927764717832
+    # The thesis's hardware against its model (issue 18, docs/model.md section 9)
+    # The flapper is mounted on the APA (false: the bare APA of Table 12 / Table 15); Sections 3.4.5, 4.2
+    flapper_mounted: true
+    # Mounted assembly's Bouc-Wen A over the bare APA's [1]; Fig. 60, docs/model.md section 9
+    assembly_hysteresis_factor: 0.75
+    # Mounted assembly's Bouc-Wen B over the bare APA's [1]; Fig. 60, Table 15's B range
+    assembly_shape_factor: 2.5
+    # Half-width of the play (lost motion) between APA tip (gauge) and nozzle point (laser) [m]; Table 16 at 0.05 Hz, Fig. 61
+    flapper_hysteresis_m: 1.0e-07
     # Control step rate (one drive command per step; 0: the time mode's default, 10 kHz lockstep, 1 kHz real time) [Hz]; docs/model.md: Table 7 needs several kHz in simulation; Section 1.4: the laser samples at 1 kHz, the rate this host sustains in real time (docs/performance.md); read-only
     control_rate_hz: 0.0
     # lockstep: simulated time, plant owns /clock; realtime: wall-clock steps; read-only

@@ -21,7 +21,7 @@ import sys
 
 from .core import thesis
 from .core import tuning
-from .core.plant import PlantParams
+from .core.plant import MODEL_TERMS, thesis_model
 from .identify import (_json_safe, IdentifyError, node_key, read_parameter_file,
                        write_parameter_file)
 
@@ -29,14 +29,19 @@ EXIT_OK, EXIT_INFEASIBLE, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def load_model(path):
-    """Read PlantParams from a parameter file's plant_simulator section (else defaults)."""
+    """Read PlantParams from a parameter file's plant_simulator section (else defaults).
+
+    The model is what the file holds: assembly terms (issue 18) it does not set are
+    neutral (plant.MODEL_TERMS), since an identified model has none beyond its fit.
+    Without a file: the thesis's model (plant.thesis_model()).
+    """
     from .nodes.plant_simulator import plant_params_from
     if path is None:
-        return PlantParams()
+        return thesis_model()
     nodes = read_parameter_file(path)
     if 'plant_simulator' not in nodes:
         raise IdentifyError(f'{path}: no plant_simulator section')
-    plant = plant_params_from(nodes['plant_simulator'])
+    plant = plant_params_from(dict(MODEL_TERMS, **nodes['plant_simulator']))
     bad = plant.problems()
     if bad:
         raise IdentifyError(f'{path}: ' + '; '.join(bad))

@@ -23,7 +23,14 @@ from piezo_flapper_ros.core.adaptive import (AdaptiveInverseBoucWen, AdaptiveSet
                                              settings_for_plant)
 from piezo_flapper_ros.core.bouc_wen import BoucWen, BoucWenParams
 from piezo_flapper_ros.core.compensator import InverseBoucWen
-from piezo_flapper_ros.core.plant import Plant, PlantParams, with_bouc_wen
+from piezo_flapper_ros.core.plant import Plant, PlantParams, thesis_model, with_bouc_wen
+
+
+def model_params(**kw):
+    """PlantParams on the thesis's model (no assembly terms, issue 18): these tests
+    check the algorithm against the model it was built for."""
+    return thesis_model(PlantParams(**kw))
+
 
 RATE = 10000.0                                      # control rate (docs/model.md)
 GRID = int(round(RATE / thesis.LASER_RATE_HZ))      # the 1 kHz laser: every 10th sample
@@ -31,8 +38,8 @@ P12 = bw.NAMED_SETS['table12']
 # The larger of the two Table 15 sets that are invertible with Table 12's d
 # (test_compensator.py): A 15 % larger, B 28 % smaller, C 75 % larger than Table 12.
 T15 = bw.NAMED_SETS['table15_1Hz_triangle']
-PLANT15 = with_bouc_wen(PlantParams(), A=T15.A, B=T15.B, C=T15.C)
-GAIN = PlantParams().stroke_gain
+PLANT15 = with_bouc_wen(model_params(), A=T15.A, B=T15.B, C=T15.C)
+GAIN = model_params().stroke_gain
 STROKE = thesis.CLOSED_LOOP_STROKE_M                # Table 16: 0-15 um
 
 
@@ -51,7 +58,7 @@ def _errors(estimate, true):
 
 @functools.lru_cache(maxsize=None)
 def _step_change_run(freq, cycles=10, change_cycle=2):
-    rec = loop.simulate(_sine(freq, cycles), RATE, 'pi_feedforward', PlantParams(),
+    rec = loop.simulate(_sine(freq, cycles), RATE, 'pi_feedforward', model_params(),
                         compensator_params=P12, adaptive=True,
                         plant_changes=[(change_cycle / freq, PLANT15)])
     return rec, int(round(RATE / freq)), change_cycle
@@ -86,7 +93,7 @@ def test_lag_setting_is_the_plants_sampled_voltage_to_displacement_delay():
     # the sampled stack voltage by what settings_for_plant predicts (13.9 us at 10 kHz;
     # the mode alone would be 2ζ/ωn = 33 us).
     lin = BoucWenParams(A=1e-12)
-    p = replace(PlantParams(), bouc_wen=lin, strain_gauge_noise_m=0.0, laser_noise_m=0.0)
+    p = replace(model_params(), bouc_wen=lin, strain_gauge_noise_m=0.0, laser_noise_m=0.0)
     plant = Plant(p)
     f, t = 100.0, np.arange(int(0.06 * RATE)) / RATE
     v, x = np.empty(t.size), np.empty(t.size)
@@ -323,7 +330,7 @@ def test_at_100hz_the_fixed_compensators_figure_is_mostly_phase_lag():
 @functools.lru_cache(maxsize=None)
 def _rate_dependent(freq, adaptive):
     ref = _sine(freq, thesis.CYCLES)
-    p = replace(PlantParams(), rate_dependent=True)
+    p = replace(model_params(), rate_dependent=True)
     rec = loop.simulate(ref, RATE, 'pi_feedforward', p, compensator_params=P12,
                         adaptive=adaptive or None)
     laser = metrics.inner_mean(metrics.hysteresis_per_cycle(
@@ -375,7 +382,7 @@ def test_adaptive_with_auto_drive_holds_100hz_below_1_percent_in_the_core():
     # beyond_100hz_adaptive_auto scenario in the core): the hand-over swaps to the
     # charge estimate, which learns the narrow loop instead of re-learning the wide one.
     ref = _sine(100.0, 20)
-    p = replace(PlantParams(), rate_dependent=True, laser_rate_hz=0.0, amplifier_mode='auto')
+    p = replace(model_params(), rate_dependent=True, laser_rate_hz=0.0, amplifier_mode='auto')
     rec = loop.simulate(ref, RATE, 'pi_feedforward', p, compensator_params=P12,
                         adaptive=True, lead_periods=1.0)
     per = metrics.hysteresis_per_cycle(rec.t, rec.reference, rec.laser, ref.period)

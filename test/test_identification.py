@@ -23,7 +23,7 @@ from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.bouc_wen import BoucWenParams, h_step, NAMED_SETS
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import hysteresis_percent
-from piezo_flapper_ros.core.plant import PlantParams
+from piezo_flapper_ros.core.plant import MODEL_TERMS, PlantParams, thesis_model
 from piezo_flapper_ros.core.signals import make_reference
 
 G = PlantParams().stroke_gain           # coupling × lever = 0.548 (docs/model.md)
@@ -41,8 +41,11 @@ def open_loop(kind, f, cycles, seed, params=P12, rate=1000.0, **plant):
     """Record of an open-loop 0-150 V run (Section 4.2: the stack driven over its range)."""
     ref = make_reference(kind, amplitude=75.0, offset=75.0, frequency_hz=f, cycles=cycles,
                          unit='V')
+    # The model alone (no assembly terms): these tests ask whether identify gives back the
+    # set the plant was made with.
     return simulate(ref, rate, mode='open_loop',
-                    plant_params=PlantParams(bouc_wen=params, seed=seed, **plant))
+                    plant_params=PlantParams(bouc_wen=params, seed=seed,
+                                             **dict(MODEL_TERMS, **plant)))
 
 
 def write_bag(path, rec):
@@ -323,7 +326,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 def test_mode_damping_and_gain_from_a_chirp_and_a_step(tmp_path):
     # Open-loop voltage chirp ±2 V around 30 V up past the mode, and a 10 → 30 V step, at
     # 20 kHz with the strain gauge read every step (Section 3.7 found the mode by chirp).
-    p = PlantParams(seed=8)
+    p = thesis_model(PlantParams(seed=8))
     chirp = make_reference('chirp', amplitude=2.0, offset=30.0, f0_hz=10.0, f1_hz=3000.0,
                            duration=1.0, unit='V')
     step = make_reference('step', amplitude=20.0, offset=10.0, t_step=0.01, duration=0.03,
@@ -396,7 +399,9 @@ def test_identification_from_a_recorded_graph_run(tmp_path):
     run = identify.load_run(path)
     assert run.kind == 'sine' and run.frequency_hz == 1.0
     assert run.t.size == 3001
-    fit = ident.fit_bouc_wen([run], G)
+    # The Table 15 scenarios run the bare APA (Section 4.2): coupling and lever 1, so the
+    # stroke gain is 1, and the bare APA's set is Table 12.
+    fit = ident.fit_bouc_wen([run], 1.0)
     for k in ('d', 'A', 'B'):
         assert rel(getattr(fit.params, k), getattr(P12, k)) < 0.01, k
     assert rel(fit.params.C, P12.C) < 0.1     # 3 cycles: C to ~3 % (1 σ)

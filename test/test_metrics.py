@@ -87,6 +87,42 @@ def test_thesis_worked_example_fig61():
     assert round(m.hysteresis_percent(x, y), 1) == thesis.FIG61_PI_HYS_PERCENT
 
 
+def test_thesis_reading_is_the_gap_at_mid_input_over_the_raw_range():
+    # hysteresis_mid_gap_percent on the Fig. 61 loop above: the gap at mid input is
+    # 9.823 - 9.593 um, the range 19 um: Section 4.3's 1.2 % exactly as it computed it.
+    s = np.linspace(0.0, 1.0, 5001)
+    bow = 4 * s * (1 - s)
+    mid = 19.0 * s + (9.708 - 9.5) * bow
+    asc, desc = mid - 0.115 * bow, mid + 0.115 * bow
+    x = np.concatenate((s, s[::-1][1:]))
+    y = np.concatenate((asc, desc[::-1][1:])) * UM
+    assert m.hysteresis_mid_gap_percent(x, y) == pytest.approx(100 * 0.23 / 19, rel=1e-9)
+    # A lagging sine, y = sin(th - phi) against x = sin th: at x = 0 the branches are at
+    # -+sin(phi), the range 2, so 100 sin(phi) %; the mid gap is the widest one here.
+    th = np.linspace(0.0, 2 * np.pi, 1000, endpoint=False)
+    y = np.sin(th - 0.1)
+    assert m.hysteresis_mid_gap_percent(np.sin(th), y) == pytest.approx(
+        100 * math.sin(0.1), rel=1e-4)
+    # Raw samples: one noise spike widens the range and so lowers the figure (the binned
+    # reading takes it out); constant output or no crossing on one branch gives nan.
+    y_spike = y.copy()
+    y_spike[10] += 1.0
+    assert m.hysteresis_mid_gap_percent(np.sin(th), y_spike) == pytest.approx(
+        100 * math.sin(0.1) * 2 / np.ptp(y_spike), rel=1e-4)
+    assert math.isnan(m.hysteresis_mid_gap_percent(np.sin(th), np.ones_like(th)))
+    assert math.isnan(m.hysteresis_mid_gap_percent(s, s))
+
+
+def test_cycle_results_carry_the_thesis_reading():
+    # CycleAnalyzer / analyze_cycles (the online analyzer and the bag analysis) report it.
+    t = np.arange(3000) * 1e-3
+    x = np.sin(2 * np.pi * t)
+    y = np.sin(2 * np.pi * t - 0.1)
+    res = m.analyze_cycles(t, x, y, 1.0)
+    assert [r.hysteresis_thesis_percent for r in res] == pytest.approx(
+        [100 * math.sin(0.1)] * len(res), rel=1e-3)
+
+
 def test_bouc_wen_table12_reference_value():
     # numerics.md: Table 12 parameters, 0-150 V sine, quasi-static: 75.6 um stroke and
     # 14.6 % hysteresis by the branch-gap definition (independent implementation).

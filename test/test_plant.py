@@ -14,11 +14,12 @@ import pytest
 
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.bouc_wen import BoucWen
-from piezo_flapper_ros.core.plant import Plant, PlantParams, with_bouc_wen
+from piezo_flapper_ros.core.plant import Plant, PlantParams, thesis_model, with_bouc_wen
 
 DT = 1e-4  # 10 kHz control step
-CLEAN = PlantParams(strain_gauge_noise_m=0.0, laser_noise_m=0.0, strain_gauge_quantum_m=0.0,
-                    laser_quantum_m=0.0)
+# The blocks' own equations: the assembly terms (issue 18) neutral, tested on their own below.
+CLEAN = thesis_model(PlantParams(strain_gauge_noise_m=0.0, laser_noise_m=0.0,
+                                 strain_gauge_quantum_m=0.0, laser_quantum_m=0.0))
 
 
 def _hold(plant, v, seconds, dt=DT):
@@ -73,6 +74,64 @@ def test_bouc_wen_inside_the_plant_is_integrated_in_the_voltage():
         out = plant.step(float(u), DT)
         el.step(out.v_piezo)
         assert abs(plant.h - el.h) <= 1e-11 * CLEAN.bouc_wen.h_bound
+
+
+# --- the assembly against the bare-APA model (issue 18, docs/model.md section 9) ----------
+
+def test_assembly_terms_defaults_and_the_bare_apa():
+    p = PlantParams()
+    bw = p.bouc_wen
+    # bouc_wen_* is the bare APA, Table 12 (Section 3.4.5 fitted it there).
+    assert (bw.A, bw.B, bw.C, bw.d) == pytest.approx((0.202306275e-6, 0.024332686,
+                                                      0.002060996, 0.602451096e-6))
+    # Fitted to Fig. 60 (12.6 % open loop, 5.26 % with the bare-APA compensator).
+    m = p.mounted_bouc_wen
+    assert m.A == pytest.approx(0.75 * bw.A, rel=1e-12)
+    assert m.B == pytest.approx(2.5 * bw.B, rel=1e-12)
+    assert (m.C, m.d, m.n) == (bw.C, bw.d, bw.n)
+    # 2 x 0.1 um over the 15 um stroke = 1.33 %: Table 16's 0.05 Hz floor (1.0-1.3 %).
+    assert 2 * p.flapper_hysteresis_m / thesis.CLOSED_LOOP_STROKE_M == pytest.approx(
+        0.0133, abs=1e-4)
+    bare = replace(p, flapper_mounted=False)
+    assert bare.mounted_bouc_wen == bw
+    assert (bare.load_coupling, bare.load_lever) == (1.0, 1.0)
+    # The thesis's model: every assembly term neutral.
+    assert thesis_model().mounted_bouc_wen == bw and thesis_model().flapper_hysteresis_m == 0
+    assert 'assembly_shape_factor must be a positive finite number' in replace(
+        p, assembly_shape_factor=0.0).problems()
+
+
+def test_flapper_lost_motion_is_a_loop_between_gauge_and_laser():
+    clean = replace(PlantParams(), strain_gauge_noise_m=0.0, laser_noise_m=0.0,
+                    strain_gauge_quantum_m=0.0, laser_quantum_m=0.0)
+    plant = Plant(clean)
+    w = clean.flapper_hysteresis_m
+    # A slow ramp (40 V in 0.2 s, the 1645 Hz mode follows without ringing): past the
+    # first w of travel the laser trails the gauge by the play's half-width w.
+    for v in np.linspace(0.0, 40.0, 2000):
+        out = plant.step(float(v), DT)
+    assert out.strain_gauge - out.laser == pytest.approx(w, rel=1e-6)
+    assert out.laser == out.x_flapper
+    # Falling: the gap turns to -w, a loop 2w wide the gauge cannot see.
+    for v in np.linspace(40.0, 0.0, 2000):
+        out = plant.step(float(v), DT)
+    assert out.strain_gauge - out.laser == pytest.approx(-w, rel=1e-6)
+    # Motion inside the gap does not pass: up to 0.2 V back up (66 nm of the 200 nm gap)
+    # leaves the laser still; sensor noise fed back by a PI does not dither it away.
+    x = _hold(plant, 0.0, 0.01).laser     # settled on the descending edge
+    for v in (0.1, 0.2):
+        out = _hold(plant, v, 0.01)
+        assert out.laser == pytest.approx(x, abs=1e-15)
+
+
+def test_bare_apa_laser_reads_the_free_stroke():
+    bare = replace(CLEAN, flapper_mounted=False)
+    plant = Plant(bare)
+    out = _hold(plant, 75.0, 0.02)
+    x_free = bare.bouc_wen.d * plant.v - plant.h
+    # No flapper load (coupling 1), the laser on the APA tip (lever 1).
+    assert out.x_apa == pytest.approx(x_free, rel=1e-9)
+    assert out.laser == pytest.approx(x_free, abs=1e-15)
 
 
 # --- amplifier --------------------------------------------------------------------------

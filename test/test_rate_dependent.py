@@ -9,11 +9,18 @@ import pytest
 
 from piezo_flapper_ros.core import metrics, rate_dependent as rd, thesis
 from piezo_flapper_ros.core.bouc_wen import BoucWen, BoucWenParams
-from piezo_flapper_ros.core.plant import Plant, PlantParams
+from piezo_flapper_ros.core.plant import Plant, PlantParams, thesis_model
+
+
+def model_params(**kw):
+    """PlantParams on the thesis's model (no assembly terms, issue 18): these tests
+    check the algorithm against the model it was built for."""
+    return thesis_model(PlantParams(**kw))
+
 
 P12 = BoucWenParams()
 LAW = rd.RateLaw()
-CLEAN = replace(PlantParams(rate_dependent=True), strain_gauge_noise_m=0.0, laser_noise_m=0.0,
+CLEAN = replace(model_params(rate_dependent=True), strain_gauge_noise_m=0.0, laser_noise_m=0.0,
                 strain_gauge_quantum_m=0.0, laser_quantum_m=0.0, laser_rate_hz=0.0)
 SAMPLES_PER_CYCLE = 2000
 
@@ -112,11 +119,11 @@ def test_hysteresis_grows_with_frequency_and_extrapolates_along_the_law():
 
 
 def test_rate_law_off_by_default_and_its_fields_are_inert():
-    assert PlantParams().rate_dependent is False
-    odd = replace(PlantParams(), rate_law=rd.RateLaw(slope_percent_per_decade=5.0),
+    assert model_params().rate_dependent is False
+    odd = replace(model_params(), rate_law=rd.RateLaw(slope_percent_per_decade=5.0),
                   max_handover_step_v=7.0)
     runs = []
-    for p in (PlantParams(), odd):
+    for p in (model_params(), odd):
         plant = Plant(p)
         runs.append([plant.step(40.0 + 30.0 * math.sin(0.01 * k), 1e-4).strain_gauge
                      for k in range(3000)])
@@ -171,7 +178,7 @@ def test_law_refuses_what_would_break_the_model():
     steep = rd.RateLaw(hys_ref_percent=18.0, slope_percent_per_decade=6.0)
     assert any('invertibility' in m for m in steep.problems(P12))
     assert any('> 0 %' in m for m in rd.RateLaw(hys_ref_percent=1.0).problems(P12))
-    bad = PlantParams(rate_dependent=True, bouc_wen=replace(P12, n=2.0))
+    bad = model_params(rate_dependent=True, bouc_wen=replace(P12, n=2.0))
     assert any('n = 1' in m for m in bad.problems())
     with pytest.raises(ValueError):
-        Plant(PlantParams(rate_dependent=True, rate_law=steep))
+        Plant(model_params(rate_dependent=True, rate_law=steep))

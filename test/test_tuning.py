@@ -19,8 +19,15 @@ from piezo_flapper_ros.core import thesis, tuning
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import step_info
 from piezo_flapper_ros.core.pi import PIGains
-from piezo_flapper_ros.core.plant import PlantParams
+from piezo_flapper_ros.core.plant import MODEL_TERMS, PlantParams, thesis_model
 from piezo_flapper_ros.core.signals import make_reference, Step
+
+
+def model_params(**kw):
+    """PlantParams on the thesis's model (no assembly terms, issue 18): these tests
+    check the algorithm against the model it was built for."""
+    return thesis_model(PlantParams(**kw))
+
 
 RATE = 10000.0          # Hz: the control rate of docs/model.md and the Section 4.4 step
 TABLE7 = {'rise_time_s': thesis.SPEC_RISE_TIME_S,
@@ -31,7 +38,7 @@ TABLE7 = {'rise_time_s': thesis.SPEC_RISE_TIME_S,
 
 @pytest.fixture(scope='module')
 def tuned():
-    return tuning.tune(PlantParams(), RATE)
+    return tuning.tune(model_params(), RATE)
 
 
 # ----------------------------------------------------------------- the models
@@ -41,7 +48,7 @@ def tuned():
 def test_step_run_is_simulate_between_and_at_the_samples(rate, mode):
     # The tuner's internal-rate run must be the loop the nodes run: at the control
     # instants it equals core.loop.simulate bit for bit (noise off; 3 kHz: 34 sub-steps).
-    p = tuning.quiet(PlantParams())
+    p = tuning.quiet(model_params())
     rec = tuning.step_run(p, PIGains(), rate, mode=mode)
     ref = simulate(Step(10e-6, 0.0, 2e-3, 30e-3), rate, mode=mode, plant_params=p,
                    gains=PIGains())
@@ -55,7 +62,7 @@ def test_linear_loop_is_the_small_signal_nonlinear_loop():
     # exactly discretised linear loop (ZOH, C(z) = kp + T·ki/(z − 1)) must reproduce the
     # nonlinear plant's samples; what is left (0.8 % of the step) is the Bouc-Wen
     # curvature over the step. At the slope d instead the loop is 24 % off.
-    p = tuning.quiet(PlantParams())
+    p = tuning.quiet(model_params())
     p = replace(p, strain_gauge_quantum_m=0.0, laser_quantum_m=0.0)
     gains = PIGains()
     amp = 0.1e-6
@@ -87,8 +94,8 @@ def test_margins_of_an_integrator_with_a_delay():
 
 
 def test_operating_slopes_span_the_loop_of_the_design_stroke():
-    bw = PlantParams().bouc_wen
-    lo, rest, hi = tuning.operating_slopes(PlantParams(), thesis.CLOSED_LOOP_STROKE_M)
+    bw = model_params().bouc_wen
+    lo, rest, hi = tuning.operating_slopes(model_params(), thesis.CLOSED_LOOP_STROKE_M)
     # At rest the slope is d − A (h = 0); over a 0-15 um loop it stays inside the
     # forward map's range [d − 2AB/(B+C), d] (notes/numerics.md) and spans both sides.
     assert rest == pytest.approx(bw.d - bw.A)
@@ -117,7 +124,7 @@ def test_tuned_gains_meet_table7_with_margin_at_10khz(tuned):
 
 
 def test_tuned_antiwindup_recovers_from_saturation_faster_than_none(tuned):
-    p = tuning.quiet(PlantParams())
+    p = tuning.quiet(model_params())
     g = tuned.gains
     assert g.antiwindup == 'back_calculation' and g.tracking_time_constant > 0.0
     with_aw, _ = tuning.saturation_recovery(p, g, RATE)
@@ -128,7 +135,7 @@ def test_tuned_antiwindup_recovers_from_saturation_faster_than_none(tuned):
 
 
 def test_spec_cannot_be_met_at_500hz_and_the_report_says_by_how_much():
-    res = tuning.tune(PlantParams(), 500.0)
+    res = tuning.tune(model_params(), 500.0)
     assert not res.feasible
     assert 'cannot be met at 500 Hz' in res.message
     failing = {k: c for k, c in res.evaluation.constraints.items() if not c['passed']}
@@ -172,9 +179,9 @@ def _model_file(tmp_path):
     """params.yaml identified from a 2-cycle open-loop run of the simulator (Table 12)."""
     rec = simulate(make_reference('sine', amplitude=75.0, offset=75.0, frequency_hz=1.0,
                                   cycles=2, unit='V'), 1000.0, mode='open_loop',
-                   plant_params=PlantParams(seed=11))
+                   plant_params=model_params(seed=11))
     fit = ident.fit_bouc_wen([ident.Run(rec.t, rec.v_piezo, rec.laser)],
-                             PlantParams().stroke_gain)
+                             model_params().stroke_gain)
     path = tmp_path / 'params.yaml'
     identify.write_parameter_file(path, identify.parameter_data(fit))
     return path
@@ -195,8 +202,10 @@ def test_tuned_gains_set_live_make_the_recorded_step_meet_table7(tmp_path):
     # The Section 4.4 step scenario: 10 um at 2 ms, PI on the strain gauge (its noise
     # on), the laser read every step and noise-free so the 1 % band (0.1 um, 3 σ of the
     # sensor noise) measures the position, not the noise.
+    # The plant is the identified model itself (assembly terms neutral, issue 18): the
+    # test asks whether the graph gives the step the tuner predicted on that model.
     plant = dict(nodes['plant_simulator'], laser_rate_hz=0.0, laser_noise_m=0.0,
-                 duration_s=test.duration)
+                 duration_s=test.duration, **MODEL_TERMS)
     params = graph_parameters({
         'reference_generator': {'kind': 'step', 'unit': 'm', 'amplitude': test.amplitude,
                                 'offset': 0.0, 't_step': test.t_step,

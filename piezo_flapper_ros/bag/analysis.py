@@ -61,7 +61,8 @@ MAX_DISPLACEMENT_M = 1e-3
 MAX_VOLTAGE_V = 1e3
 # The figures of the online `analysis` topic (nodes/hysteresis_analyzer.FIGURES).
 ONLINE_FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
-                  'max_tracking_error', 'rms_tracking_error', 'peak_to_peak')
+                  'max_tracking_error', 'rms_tracking_error', 'peak_to_peak',
+                  'hysteresis_thesis_percent')
 # Issue 10 (beyond the thesis): the plant's last status keys, as numbers in the report,
 # and the adaptive compensator's estimate names (bouc_wen_compensator's
 # `compensator_estimate`).
@@ -573,6 +574,8 @@ def _compare_online(online, results):
             agrees = False
             continue
         for key in ONLINE_FIGURES[1:]:
+            if key not in msg:
+                continue    # a bag from before the figure was published
             a, b = float(msg.get(key, math.nan)), float(getattr(r, key))
             if math.isnan(a) and math.isnan(b):
                 continue
@@ -623,7 +626,8 @@ def empty_report():
     """
     none = {'mean': None, 'max': None, 'per_cycle': []}
     return {'kind': None, 'hysteresis_percent': dict(none),
-            'hysteresis_input_axis_percent': dict(none), 'max_tracking_error_m': dict(none),
+            'hysteresis_input_axis_percent': dict(none),
+            'hysteresis_thesis_percent': dict(none), 'max_tracking_error_m': dict(none),
             'rms_tracking_error_m': dict(none), 'peak_to_peak_m': dict(none),
             'rise_time_s': None, 'settling_time_s': None, 'overshoot_percent': None,
             'undershoot_percent': None, 'bandwidth_3db_hz': None, 'phase_90_hz': None,
@@ -677,6 +681,8 @@ def analyze(bag, overrides=None):
         report['hysteresis_percent'] = _figure(r.hysteresis_percent for r in results)
         report['hysteresis_input_axis_percent'] = _figure(
             r.hysteresis_input_axis_percent for r in results)
+        report['hysteresis_thesis_percent'] = _figure(
+            r.hysteresis_thesis_percent for r in results)
         report['max_tracking_error_m'] = _figure(r.max_tracking_error for r in results)
         report['rms_tracking_error_m'] = _figure(r.rms_tracking_error for r in results)
         report['peak_to_peak_m'] = _figure(r.peak_to_peak for r in results)

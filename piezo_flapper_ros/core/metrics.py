@@ -7,6 +7,8 @@ numpy arrays in, plain floats / dicts / dataclasses out. Definitions follow the 
   output range. Branches are told apart by the direction of the input x, which must be the
   clean signal (reference or commanded voltage); y may be noisy. The input-axis reading of
   servovalve datasheets (largest horizontal gap, % of the input range) is given as well.
+  The thesis's own reading, on raw samples at the mid input level only
+  (hysteresis_mid_gap_percent), is given beside them (docs/bags.md).
 - Per-cycle values are averaged over the inner cycles (Section 4.3: "the first and the last
   data is not used ... averaging is used with 5 cycle data").
 - Step metrics against Table 7, frequency response by the H1 estimator (Section 4.4 chirp).
@@ -229,6 +231,41 @@ def hysteresis_input_axis_percent(x, y, grid_points=200, samples_per_bin=SAMPLES
     return 100.0 * _max_gap(br[0], br[1], grid_points) / span
 
 
+def hysteresis_mid_gap_percent(x, y):
+    """Return the thesis's reading of hysteresis (%): the branch gap at mid input / range.
+
+    Section 4.3's worked example, (9.823 - 9.593) um / 19 um = 1.2 %: on raw samples (no
+    binning, no smoothing), the output of the ascending and of the descending branch
+    (told apart by the direction of x, as in hysteresis_percent) where the input crosses
+    its mid level (max(x) + min(x)) / 2, each linearly interpolated between the two
+    samples around the crossing (crossings of one branch averaged), their difference
+    divided by the raw output range max(y) - min(y). Per cycle; the thesis then averages
+    the inner cycles (inner_mean). Returns nan without a crossing on both branches or for
+    constant y. Noise enters it undamped: on the gap (about sqrt(2) s for noise s) and on
+    the range (its peaks).
+    """
+    x, y = _finite_pairs(x, y)
+    if x.size < 2:
+        return math.nan
+    span = float(np.max(y) - np.min(y))
+    mid = 0.5 * (float(np.max(x)) + float(np.min(x)))
+    if not span > 0.0:
+        return math.nan
+    dx = np.diff(x)
+    z = x - mid
+    # Segments whose ends lie on both sides of mid (or end on it), with their direction.
+    cross = (z[:-1] * z[1:] <= 0.0) & (dx != 0.0)
+    idx = np.flatnonzero(cross)
+    if idx.size == 0:
+        return math.nan
+    w = (mid - x[idx]) / dx[idx]
+    y_at = y[idx] + w * (y[idx + 1] - y[idx])
+    up = dx[idx] > 0.0
+    if not (np.any(up) and np.any(~up)):
+        return math.nan
+    return 100.0 * abs(float(np.mean(y_at[up])) - float(np.mean(y_at[~up]))) / span
+
+
 # ------------------------------------------------------------------- simple comparisons
 
 def tracking_errors(ref, y):
@@ -302,6 +339,8 @@ class CycleResult:
     rms_tracking_error: float
     peak_to_peak: float
     n_samples: int
+    # Section 4.3's reading on raw samples (hysteresis_mid_gap_percent), docs/bags.md.
+    hysteresis_thesis_percent: float = math.nan
 
 
 def _cycle_is_complete(t, t_start, t_end):
@@ -332,7 +371,8 @@ def _cycle_result(index, t_start, t_end, t, x, y, r, grid_points, samples_per_bi
             x, y, grid_points, samples_per_bin),
         max_tracking_error=max_e, rms_tracking_error=rms_e,
         peak_to_peak=float(np.ptp(finite_y)) if finite_y.size else math.nan,
-        n_samples=int(t.size))
+        n_samples=int(t.size),
+        hysteresis_thesis_percent=hysteresis_mid_gap_percent(x, y))
 
 
 def _check_cycle_args(period, t0, cycles):

@@ -43,6 +43,17 @@ _HANDOVER_STEP_V = thesis.SENSOR_NOISE_M / (
     * design.lever_ratio(thesis.FLAPPER_DF_M, thesis.FLAPPER_DP_M))
 
 
+# Issue 18 (docs/model.md section 9): what the thesis's assembly adds to the bare-APA fit.
+# Fitted so Fig. 60 comes out at 11.8 % open loop / 4.1 % compensated (thesis 12.6 / 5.26)
+# with the compensator of the bare APA: A x 0.75, B x 2.5 (Table 15's B spans 0.72-2.9 x
+# Table 12's). The flapper's play, 2 x 0.1 um of 15 um = 1.3 %, is the floor a loop closed
+# on the strain gauge leaves at the laser (Table 16 at 0.05 Hz: 1.0-1.3 %, Fig. 61: 1.2 %),
+# less what the loop's noise-driven jitter wears off it (docs/model.md section 9).
+ASSEMBLY_HYSTERESIS_FACTOR = 0.75
+ASSEMBLY_SHAPE_FACTOR = 2.5
+FLAPPER_HYSTERESIS_M = 0.1e-6
+
+
 @dataclass(frozen=True)
 class PlantParams:
     """All settings of the simulated plant, SI units, thesis defaults (docs/model.md)."""
@@ -85,24 +96,56 @@ class PlantParams:
     drive_select: DriveSelectParams = field(default_factory=DriveSelectParams)
     # Largest stack-voltage change a hand-over may add per step() call.
     max_handover_step_v: float = _HANDOVER_STEP_V
+    # The thesis's hardware against its model (issue 18, docs/model.md section 9). The
+    # bouc_wen set is the bare APA (Table 12 was fitted on it, Section 3.4.5); what the
+    # flapper adds is below. flapper_mounted False: the bare APA of Sections 3.4.5 and
+    # 4.2 (no flapper load: coupling and lever 1, the laser on the APA tip).
+    flapper_mounted: bool = True
+    # Mounted assembly's Bouc-Wen A over the bare APA's (Fig. 60 against Table 15).
+    assembly_hysteresis_factor: float = ASSEMBLY_HYSTERESIS_FACTOR
+    # Mounted assembly's Bouc-Wen B over the bare APA's (the loop's shape, Table 15's B).
+    assembly_shape_factor: float = ASSEMBLY_SHAPE_FACTOR
+    # Lost motion between the APA tip (strain gauge) and the nozzle point (laser): a play
+    # of this half-width at the nozzle point (Table 16 at 0.05 Hz, Fig. 61).
+    flapper_hysteresis_m: float = FLAPPER_HYSTERESIS_M
 
     @property
     def stroke_gain(self):
         """Static nozzle-point metres per metre of free stroke: coupling × lever."""
         return self.coupling * self.lever
 
+    @property
+    def load_coupling(self):
+        """The coupling in force: 1 for the bare APA (no flapper load)."""
+        return self.coupling if self.flapper_mounted else 1.0
+
+    @property
+    def load_lever(self):
+        """The lever in force: 1 for the bare APA (the laser on the APA tip)."""
+        return self.lever if self.flapper_mounted else 1.0
+
+    @property
+    def mounted_bouc_wen(self):
+        """The stack's Bouc-Wen set in this setup: A and B × the assembly factors if mounted."""
+        if not self.flapper_mounted or (self.assembly_hysteresis_factor,
+                                        self.assembly_shape_factor) == (1.0, 1.0):
+            return self.bouc_wen
+        return replace(self.bouc_wen, A=self.bouc_wen.A * self.assembly_hysteresis_factor,
+                       B=self.bouc_wen.B * self.assembly_shape_factor)
+
     def problems(self):
         """Return the reasons these settings are unusable (empty when fine)."""
         out = list(self.bouc_wen.problems())
         positive = ('mode_hz', 'coupling', 'lever', 'slew_v_per_s', 'amp_bandwidth_hz',
-                    'internal_rate_hz', 'charge_corner_hz')
+                    'internal_rate_hz', 'charge_corner_hz', 'assembly_hysteresis_factor',
+                    'assembly_shape_factor')
         for name in positive:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 out.append(f'{name} must be a positive finite number')
         for name in ('damping_ratio', 'strain_gauge_rate_hz', 'laser_rate_hz',
                      'strain_gauge_noise_m', 'laser_noise_m', 'strain_gauge_quantum_m',
-                     'laser_quantum_m', 'charge_hysteresis_factor'):
+                     'laser_quantum_m', 'charge_hysteresis_factor', 'flapper_hysteresis_m'):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 out.append(f'{name} must be a finite number >= 0')
@@ -197,15 +240,24 @@ class Plant:
         self.h = 0.0          # Bouc-Wen state, m
         self.h_lp = 0.0       # charge mode: slow part of h the DC path still sees
         self.x = np.zeros(2)  # APA tip [m, m/s]
+        self.x_nozzle = 0.0   # nozzle point behind the flapper's play, m
+        self._setup()
         self._reset_extensions()
         self.output = self._sample()
+
+    def _setup(self):
+        p = self.params
+        self._bw = p.mounted_bouc_wen
+        self._coupling = p.load_coupling
+        self._lever = p.load_lever
+        self._play = p.flapper_hysteresis_m if p.flapper_mounted else 0.0
 
     def _reset_extensions(self):
         p = self.params
         # Opt-in paths (rate law, 'auto', set_amplifier) run a separate step loop, so the
         # default plant's arithmetic is untouched.
         self._extended = p.rate_dependent or p.amplifier_mode == 'auto'
-        self._rate = RateDependentBoucWen(p.bouc_wen, p.rate_law) if p.rate_dependent else None
+        self._rate = RateDependentBoucWen(self._bw, p.rate_law) if p.rate_dependent else None
         self.selector = DriveSelector(p.drive_select) if p.amplifier_mode == 'auto' else None
         self.drive_mode = self.selector.mode if self.selector else p.amplifier_mode
         self.e = 0.0          # stack voltage minus amplifier output (charge drive), V
@@ -224,6 +276,7 @@ class Plant:
                          or params.laser_rate_hz != self.params.laser_rate_hz)
         self.params = params
         self._cache.clear()
+        self._setup()
         if rates_changed:
             self.strain_gauge.period = (1.0 / params.strain_gauge_rate_hz
                                         if params.strain_gauge_rate_hz > 0 else 0.0)
@@ -234,10 +287,10 @@ class Plant:
 
     def _apply_extensions(self, old):
         p = self.params
-        if (p.rate_dependent, p.rate_law, p.bouc_wen) != (old.rate_dependent, old.rate_law,
-                                                          old.bouc_wen):
+        if (p.rate_dependent, p.rate_law, p.mounted_bouc_wen) != (
+                old.rate_dependent, old.rate_law, old.mounted_bouc_wen):
             est = self._rate.estimator if self._rate else None
-            self._rate = (RateDependentBoucWen(p.bouc_wen, p.rate_law)
+            self._rate = (RateDependentBoucWen(self._bw, p.rate_law)
                           if p.rate_dependent else None)
             if self._rate and est:
                 # Keep the rate history: a live change must not reset the loop width.
@@ -315,7 +368,7 @@ class Plant:
     @property
     def bouc_wen_now(self):
         """The Bouc-Wen parameters in force for the next step."""
-        return self._rate.params if self._rate else self.params.bouc_wen
+        return self._rate.params if self._rate else self._bw
 
     def _coefficients(self, dt):
         key = dt
@@ -341,11 +394,11 @@ class Plant:
         p = self.params
         n, ds, p00, p01, p10, p11, g0, g1, a_bw, slew, a_lp = self._coefficients(dt)
         target = min(max(command, p.v_min), p.v_max)
-        bw = p.bouc_wen
+        bw = self._bw
         d = bw.d
         charge = p.amplifier_mode == 'charge'
         kappa = p.charge_hysteresis_factor
-        gain = p.coupling
+        gain = self._coupling
         v, h, h_lp = self.v, self.h, self.h_lp
         x0, x1 = float(self.x[0]), float(self.x[1])
         for _ in range(n):
@@ -378,11 +431,11 @@ class Plant:
         if self.selector is not None:
             # The plant sees only its drive, so the selector runs on it (causal).
             self._hand_over(self.selector.update(target, dt))
-        bw = self._rate.params if self._rate else p.bouc_wen
+        bw = self._rate.params if self._rate else self._bw
         d = bw.d
         charge = self.drive_mode == 'charge'
         kappa = p.charge_hysteresis_factor
-        gain = p.coupling
+        gain = self._coupling
         v, h, h_lp, e = self.v, self.h, self.h_lp, self.e
         e_start = e
         handing = self.handover_active
@@ -427,13 +480,30 @@ class Plant:
         return self.output
 
     def _sample(self):
-        p = self.params
         x_apa = float(self.x[0])
-        x_f = p.lever * x_apa
-        # The SG75 conditioner is calibrated so the strain gauge reads flapper-point metres.
+        # The SG75 conditioner is calibrated so the strain gauge reads flapper-point metres
+        # of the APA tip; what the flapper loses between there and the nozzle it cannot see.
+        x_g = self._lever * x_apa
+        w = self._play
+        # Play (backlash) operator: the nozzle moves only once the gauge point pushes it
+        # from one side of the gap; motion inside the gap (noise) does not pass.
+        x_f = min(max(self.x_nozzle, x_g - w), x_g + w) if w > 0.0 else x_g
+        self.x_nozzle = x_f
         return PlantOutput(self.v, x_apa, x_f,
-                           self.strain_gauge.sample(self.t, p.lever * x_apa),
+                           self.strain_gauge.sample(self.t, x_g),
                            self.laser.sample(self.t, x_f))
+
+
+# The assembly terms at their neutral values: the thesis's own model of its assembly
+# (Table 12 on the mounted APA, nothing between gauge and laser), for tests of the model's
+# identities and for runs that ask what the model alone would give.
+MODEL_TERMS = {'assembly_hysteresis_factor': 1.0, 'assembly_shape_factor': 1.0,
+               'flapper_hysteresis_m': 0.0}
+
+
+def thesis_model(params=None):
+    """Return PlantParams with the assembly terms neutral (MODEL_TERMS)."""
+    return replace(params or PlantParams(), **MODEL_TERMS)
 
 
 def with_bouc_wen(params, **changes):

@@ -20,7 +20,8 @@ from ..core import thesis
 from ..core.metrics import CycleAnalyzer
 
 FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
-           'max_tracking_error', 'rms_tracking_error', 'peak_to_peak')
+           'max_tracking_error', 'rms_tracking_error', 'peak_to_peak',
+           'hysteresis_thesis_percent')
 
 # A measurement waits this long (in stamps: a second of samples) for its input.
 UNPAIRED_WAIT_NS = 1_000_000_000
@@ -137,7 +138,8 @@ class HysteresisAnalyzer(Node):
     def _report(self, res, t_ns):
         self.results.append(res)
         values = (res.index, res.hysteresis_percent, res.hysteresis_input_axis_percent,
-                  res.max_tracking_error, res.rms_tracking_error, res.peak_to_peak)
+                  res.max_tracking_error, res.rms_tracking_error, res.peak_to_peak,
+                  res.hysteresis_thesis_percent)
         self.pub.publish(joint_state(t_ns, FIGURES, values))
         problems = []
         if res.hysteresis_percent > self.params['hysteresis_limit_percent']:

@@ -118,6 +118,22 @@ MODEL_SPECS = [
     Param('max_handover_step_v', _D.max_handover_step_v, 'Largest stack-voltage change a '
           'voltage/charge hand-over adds per control step', 'V',
           '0.1 um sensor noise (Section 3.7) / (d coupling lever)', min=1e-3, max=170.0),
+    # The thesis's hardware against its model (issue 18, docs/model.md section 9).
+    Param('flapper_mounted', _D.flapper_mounted, 'The flapper is mounted on the APA (false: '
+          'the bare APA, coupling and lever 1, laser on the APA tip, none of the assembly '
+          'terms below)', '', 'Section 3.4.5 and 4.2: Table 12 and Table 15 were measured '
+          'on the bare APA, Fig. 60 and Tables 16-17 on the assembly'),
+    Param('assembly_hysteresis_factor', _D.assembly_hysteresis_factor, "Mounted assembly's "
+          "Bouc-Wen A over the bare APA's (bouc_wen_A)", '1', 'Fig. 60 open loop 12.6 % / '
+          'compensated 5.26 % with the bare-APA compensator, docs/model.md section 9',
+          min=0.01, max=10.0),
+    Param('assembly_shape_factor', _D.assembly_shape_factor, "Mounted assembly's Bouc-Wen B "
+          "over the bare APA's (bouc_wen_B)", '1', "Fig. 60; Table 15's B spans 0.72-2.9 x "
+          "Table 12's, docs/model.md section 9", min=0.01, max=10.0),
+    Param('flapper_hysteresis_m', _D.flapper_hysteresis_m, 'Half-width of the play (lost '
+          'motion) between the APA tip (strain gauge) and the nozzle point (laser), at the '
+          'nozzle point', 'm', 'Table 16 at 0.05 Hz (1.0-1.3 %) and Fig. 61 (1.2 %) closed '
+          'on the gauge, docs/model.md section 9', min=0.0, max=5e-6),
 ]
 
 RUN_SPECS = [
