@@ -257,7 +257,10 @@ class Plant:
         # Opt-in paths (rate law, 'auto', set_amplifier) run a separate step loop, so the
         # default plant's arithmetic is untouched.
         self._extended = p.rate_dependent or p.amplifier_mode == 'auto'
-        self._rate = RateDependentBoucWen(self._bw, p.rate_law) if p.rate_dependent else None
+        # The rate law sets the loop from the bare APA's set (the one its Table 15 fit and
+        # PlantParams.problems check), so the assembly's Bouc-Wen factors are off under it.
+        self._rate = (RateDependentBoucWen(p.bouc_wen, p.rate_law) if p.rate_dependent
+                      else None)
         self.selector = DriveSelector(p.drive_select) if p.amplifier_mode == 'auto' else None
         self.drive_mode = self.selector.mode if self.selector else p.amplifier_mode
         self.e = 0.0          # stack voltage minus amplifier output (charge drive), V
@@ -287,10 +290,10 @@ class Plant:
 
     def _apply_extensions(self, old):
         p = self.params
-        if (p.rate_dependent, p.rate_law, p.mounted_bouc_wen) != (
-                old.rate_dependent, old.rate_law, old.mounted_bouc_wen):
+        if (p.rate_dependent, p.rate_law, p.bouc_wen) != (old.rate_dependent, old.rate_law,
+                                                          old.bouc_wen):
             est = self._rate.estimator if self._rate else None
-            self._rate = (RateDependentBoucWen(self._bw, p.rate_law)
+            self._rate = (RateDependentBoucWen(p.bouc_wen, p.rate_law)
                           if p.rate_dependent else None)
             if self._rate and est:
                 # Keep the rate history: a live change must not reset the loop width.
