@@ -31,6 +31,27 @@ def select(paths, full):
     return [s for s in scenarios if full or s.quick]
 
 
+def identified_compensator(report_dir, fit_report=None):
+    """Fit the compensator's Bouc-Wen set to the identification run's bag (issue 18).
+
+    The run is the bare APA (stroke gain 1: the laser sees the free stroke), as Table 12
+    was made (Section 3.4.5); `identify` fits it as it fits any open-loop bag. Returns the
+    bouc_wen_* values for the compensator and the fit's summary.
+    """
+    from . import identify
+    run = identify.load_run(os.path.join(report_dir, 'bag'))
+    report, fit, _, _ = identify.identify([run], stroke_gain=1.0)
+    p = fit.params
+    values = {f'bouc_wen_{k}': float(getattr(p, k)) for k in ('A', 'B', 'C', 'd', 'n')}
+    return values, report['fit']
+
+
+def runs_of(chosen):
+    """(scenario, profile) pairs in campaign order: the identification run(s) first."""
+    ordered = sorted(chosen, key=lambda s: not s.identifies)
+    return [(s, p) for s in ordered for p in s.profiles]
+
+
 class Progress:
     """One updating status line on a terminal; plain lines elsewhere."""
 
@@ -69,10 +90,16 @@ class Progress:
 
 
 def _main_figures(report):
-    """Return the thesis figures of this run: [(metric, thesis, ours)]."""
+    """Return the thesis figures of this run: [(metric, thesis, ours)].
+
+    A `thesis`-profile run's hysteresis is its thesis reading (docs/bags.md).
+    """
     rows = []
     for metric, thesis_value in report.get('thesis', {}).items():
-        ours = report.get(metric)
+        key = metric
+        if metric == 'hysteresis_percent' and report.get('profile') == 'thesis':
+            key = 'hysteresis_thesis_percent'
+        ours = report.get(key)
         if isinstance(ours, dict):
             ours = ours.get('mean')
         rows.append((metric, thesis_value,
@@ -80,7 +107,13 @@ def _main_figures(report):
     return rows
 
 
-def write_summary(out_dir, reports, full, processes, wall):
+def _mean(report, key):
+    v = report.get(key)
+    v = v.get('mean') if isinstance(v, dict) else v
+    return float(v) if isinstance(v, (int, float)) else math.nan
+
+
+def write_summary(out_dir, reports, full, processes, wall, identification=None):
     entries = []
     for r in reports:
         figures = [{'metric': m, 'thesis': t, 'ours': o,
@@ -89,12 +122,16 @@ def write_summary(out_dir, reports, full, processes, wall):
         plots = sorted(os.path.relpath(p, out_dir)
                        for p in glob.glob(os.path.join(out_dir, r['scenario'], '*.png')))
         entries.append({'scenario': r['scenario'], 'reproduces': r['reproduces'],
+                        'profile': r.get('profile', ''),
+                        'hysteresis_thesis_percent': _mean(r, 'hysteresis_thesis_percent'),
+                        'hysteresis_binned_percent': _mean(r, 'hysteresis_percent'),
                         'figures': figures, 'checks': r['checks'],
                         'passed': all(c['passed'] for c in r['checks']),
                         'wall_time_s': r['wall_time_s'], 'steps': r['steps'],
                         'plots': plots})
     summary = {'full': full, 'processes': processes, 'wall_time_s': wall,
-               'passed': all(e['passed'] for e in entries), 'runs': entries}
+               'passed': all(e['passed'] for e in entries), 'runs': entries,
+               'identified_compensator': identification}
     with open(os.path.join(out_dir, 'campaign.json'), 'w') as f:
         json.dump(summary, f, indent=2, sort_keys=True, default=experiment._json_default)
     lines = ['# Thesis campaign on the simulator', '',
@@ -102,8 +139,9 @@ def write_summary(out_dir, reports, full, processes, wall):
              f"{'in separate processes' if processes else 'composed in one process'}, "
              f'{len(entries)} runs in {wall:.0f} s wall time. '
              f"Overall: **{'PASS' if summary['passed'] else 'FAIL'}**.", '',
-             '| run | reproduces | figure | thesis | ours | difference | checks |',
-             '|---|---|---|---|---|---|---|']
+             '| run | profile | reproduces | figure | thesis | ours | difference | '
+             'hysteresis thesis reading / binned | checks |',
+             '|---|---|---|---|---|---|---|---|---|']
     for e in entries:
         checks = '; '.join(
             f"{'✔' if c['passed'] else '✘'} {c['metric']} "
@@ -113,14 +151,22 @@ def write_summary(out_dir, reports, full, processes, wall):
                                                   'difference': None}]):
             diff = fig['difference']
             lines.append(
-                f"| {e['scenario'] if k == 0 else ''} | {e['reproduces'] if k == 0 else ''} | "
+                f"| {e['scenario'] if k == 0 else ''} | {e['profile'] if k == 0 else ''} | "
+                f"{e['reproduces'] if k == 0 else ''} | "
                 f"{fig['metric']} | {_fmt(fig['thesis'])} | {_fmt(fig['ours'])} | "
-                f"{_fmt(diff)} | {checks if k == 0 else ''} |")
+                f"{_fmt(diff)} | {_fmt(e['hysteresis_thesis_percent'])} / "
+                f"{_fmt(e['hysteresis_binned_percent'])} | {checks if k == 0 else ''} |")
     lines += ['', '## Plots', '']
     for e in entries:
         if e['plots']:
             links = ', '.join(f'[{os.path.basename(p)}]({p})' for p in e['plots'])
             lines.append(f"- {e['scenario']}: {links}")
+    if identification:
+        lines += ['', '## Compensator', '',
+                  "Every run's compensator holds the set `identify` fitted to the bare-APA "
+                  '1 Hz triangle run (Section 3.4.5, Table 12), never the plant\'s own: '
+                  + ', '.join(f'{k} {v:.6g}' for k, v in identification['values'].items())
+                  + f" (from {identification['run']})."]
     lines += ['', 'Where a figure cannot match, the scenario file and docs/model.md say why.']
     with open(os.path.join(out_dir, 'campaign.md'), 'w') as f:
         f.write('\n'.join(lines) + '\n')
@@ -156,29 +202,44 @@ def main(argv=None):
     except scn.ScenarioError as e:
         print(f'campaign: {e}', file=sys.stderr)
         return experiment.EXIT_BAD_INPUT
+    if not any(s.identifies for s in chosen):
+        # The compensator's model comes from the identification run: always run it.
+        ident = [s for s in select(paths, True) if s.identifies]
+        if not ident:
+            print('campaign: no identification scenario (identifies: true)', file=sys.stderr)
+            return experiment.EXIT_BAD_INPUT
+        chosen = ident[:1] + chosen
     os.makedirs(args.out, exist_ok=True)
+    plan = runs_of(chosen)
     total = 0
-    for s in chosen:
-        _, _, ref = experiment.prepare(s)
-        total += int(round(ref.duration * s.control_rate_hz))
+    for s, p in plan:
+        _, _, ref = experiment.prepare(s, p)
+        total += int(round(ref.duration * scn.for_profile(s, p).control_rate_hz))
     progress = Progress(total)
     reports = []
+    identification = None
     t0 = time.monotonic()
-    for i, s in enumerate(chosen, 1):
-        _, _, ref = experiment.prepare(s)
+    for i, (s, p) in enumerate(plan, 1):
+        _, _, ref = experiment.prepare(s, p)
 
         def on_progress(t, i=i, s=s, ref=ref):
-            progress.update(i, len(chosen), s, t, ref.duration, s.control_rate_hz)
+            progress.update(i, len(plan), s, t, ref.duration, s.control_rate_hz)
 
+        comp = None if identification is None else identification['values']
         try:
-            report = experiment.run(s, args.out, args.processes, on_progress=on_progress)
-        except (scn.ScenarioError, TimeoutError, RuntimeError) as e:
+            report = experiment.run(s, args.out, args.processes, on_progress=on_progress,
+                                    profile=p, compensator=comp)
+            if s.identifies and identification is None:
+                values, fit = identified_compensator(
+                    os.path.join(args.out, report['scenario']))
+                identification = {'run': report['scenario'], 'values': values, 'fit': fit}
+        except (scn.ScenarioError, TimeoutError, RuntimeError, ValueError) as e:
             print(f'campaign: {s.name}: run failed: {e}', file=sys.stderr)
             return experiment.EXIT_RUN_FAILED
         reports.append(report)
-        progress.finished(i, len(chosen), report)
+        progress.finished(i, len(plan), report)
     summary = write_summary(args.out, reports, args.full, args.processes,
-                            time.monotonic() - t0)
+                            time.monotonic() - t0, identification)
     print(f"campaign: {'PASS' if summary['passed'] else 'FAIL'}: {len(reports)} runs, "
           f"{summary['wall_time_s']:.0f} s; see {os.path.join(args.out, 'campaign.md')}")
     return experiment.EXIT_OK if summary['passed'] else experiment.EXIT_CHECK_FAILED

@@ -1,7 +1,11 @@
 """experiment: run one scenario over the real node graph, record it, analyse the bag.
 
     ros2 run piezo_flapper_ros experiment config/scenarios/table16_10hz_pi_comp.yaml --out out/
-    experiment <scenario.yaml> --out <dir> [--processes] [--timeout S]
+    experiment <scenario.yaml> --out <dir> [--processes] [--timeout S] [--profile P]
+
+--profile picks the controller profile (thesis or tuned, of those the scenario lists;
+default its first). Run alone, the compensator holds its config's set (Table 12); the
+campaign gives it the set identified from its own bare-APA run (docs/campaign.md).
 
 No launch file: the runner starts the five nodes itself (composed in one process, or one
 process each with --processes), waits for the whole graph, records every topic into
@@ -36,9 +40,15 @@ def _reference(params):
     return reference_from(values)
 
 
-def prepare(sc):
-    """Per-node parameters and run settings for a scenario (no ROS needed)."""
-    nodes = scn.node_parameters(sc)
+def prepare(sc, profile=None, compensator=None):
+    """Per-node parameters and run settings for a scenario (no ROS needed).
+
+    ``profile`` (default: the scenario's first) and ``compensator`` (bouc_wen_* values)
+    go to scenario.node_parameters.
+    """
+    profile = profile or sc.profiles[0]
+    sc = scn.for_profile(sc, profile)
+    nodes = scn.node_parameters(sc, profile, compensator)
     try:
         ref = _reference(nodes)
     except ValueError as e:
@@ -71,6 +81,39 @@ def prepare(sc):
     return params, analysis, ref
 
 
+def run_name(sc, profile):
+    """Return the run's folder name: the scenario's, with the profile if it runs several."""
+    return sc.name if len(sc.profiles) == 1 else f'{sc.name}_{profile}'
+
+
+def profile_checks(sc, profile):
+    """Return the scenario's checks that apply to this profile, in its reading.
+
+    A check with `profile` applies to that profile only. In `thesis` runs hysteresis is
+    read the thesis's way (hysteresis_thesis_percent, docs/bags.md), and each thesis
+    hysteresis figure of the scenario adds issue 18's goal: within a factor 1.5 of it
+    (Fig. 60: within 1.5 percentage points). Beyond-the-thesis runs keep their own checks.
+    """
+    out = []
+    for c in sc.checks:
+        if c.get('profile', profile) != profile:
+            continue
+        c = {k: v for k, v in c.items() if k != 'profile'}
+        if profile == 'thesis' and c['metric'] == 'hysteresis_percent':
+            c['metric'] = 'hysteresis_thesis_percent'
+        out.append(c)
+    value = sc.thesis.get('hysteresis_percent')
+    if profile == 'thesis' and value is not None and not sc.name.startswith('beyond_'):
+        if sc.name.startswith('fig60_'):
+            lo, hi, why = value - 1.5, value + 1.5, 'within 1.5 points'
+        else:
+            lo, hi, why = value / 1.5, value * 1.5, 'within x1.5'
+        for kind, limit in (('min', lo), ('max', hi)):
+            out.append({'metric': 'hysteresis_thesis_percent', kind: round(limit, 4),
+                        'source': f'issue 18: thesis profile {why} of {value} %'})
+    return out
+
+
 def evaluate_checks(checks, report, sweep_top_hz=None):
     """Each scenario check against the report: name, limit, measured, passed, source.
 
@@ -100,8 +143,13 @@ def evaluate_checks(checks, report, sweep_top_hz=None):
     return out
 
 
-def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=None):
+def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=None,
+        profile=None, compensator=None):
     """Run one scenario; return its report dict (also written to <out_dir>/<name>/).
+
+    ``profile`` (default: the scenario's first) names the controller profile, written as
+    `profile` in the report; ``compensator`` (bouc_wen_* values) is the compensator's
+    model where the scenario sets none (the campaign's identified set).
 
     on_graph(graph) is called once the graph is up and recorded, before the plant starts
     (fault injection, tools). A node process that dies raises graph.NodeDied after the
@@ -111,8 +159,10 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     from .analyze import analyze_bag
     from .bag.recorder import BagRecorder, snapshot_parameters
 
-    params, analysis, ref = prepare(sc)
-    run_dir = os.path.join(out_dir, sc.name)
+    profile = profile or sc.profiles[0]
+    params, analysis, ref = prepare(sc, profile, compensator)
+    sc = scn.for_profile(sc, profile)
+    run_dir = os.path.join(out_dir, run_name(sc, profile))
     bag_path = os.path.join(run_dir, 'bag')
     if os.path.lexists(bag_path):
         raise scn.ScenarioError(f'{bag_path} exists already; not overwriting it')
@@ -169,11 +219,13 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
         client.close()
     wall = time.monotonic() - t_wall
     report = analyze_bag(bag_path, run_dir)
-    report['scenario'] = sc.name
+    report['scenario'] = run_name(sc, profile)
     report['reproduces'] = sc.reproduces
     report['thesis'] = sc.thesis
+    report['profile'] = profile
+    report['compensator'] = dict(compensator or {})
     top = max(ref.f0_hz, ref.f1_hz) if ref.kind == 'chirp' else None
-    report['checks'] = evaluate_checks(sc.checks, report, top)
+    report['checks'] = evaluate_checks(profile_checks(sc, profile), report, top)
     report['wall_time_s'] = wall
     report['simulated_time_s'] = float(ref.duration)
     report['steps'] = steps
@@ -238,10 +290,15 @@ def main(argv=None):
     ap.add_argument('--processes', action='store_true',
                     help='one process per node instead of all composed in this one')
     ap.add_argument('--timeout', type=float, default=None, help='wall-time limit of the run, s')
+    ap.add_argument('--profile', choices=scn.PROFILES, default=None,
+                    help="controller profile (default: the scenario's first; docs/campaign.md)")
     args = ap.parse_args(argv)
     try:
         sc = scn.load(args.scenario)
-        report = run(sc, args.out, args.processes, args.timeout)
+        if args.profile is not None and args.profile not in sc.profiles:
+            raise scn.ScenarioError(f'{os.path.basename(sc.path)}: profile {args.profile!r} '
+                                    f'not in the scenario\'s profiles {sc.profiles}')
+        report = run(sc, args.out, args.processes, args.timeout, profile=args.profile)
     except scn.ScenarioError as e:
         print(f'experiment: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT

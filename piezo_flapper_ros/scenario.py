@@ -15,16 +15,23 @@ A scenario is a YAML mapping (config/scenarios/*.yaml):
       plant_simulator: {...}
       bouc_wen_compensator: {...}
       hysteresis_analyzer: {...}
-    bouc_wen_set: table12               # optional: a named set for plant + compensator
+    bouc_wen_set: table12               # optional: a named set for the compensator
+    profiles: [thesis, tuned]           # controller profiles to run (default [thesis])
+    identifies: false                   # the campaign's identification run (issue 18)
     analysis: {kind: cycles|step|chirp, ...}
     checks:                             # pass/fail against the thesis and the specs
-      - {metric: hysteresis_percent, max: 2.0, source: Table 16}
+      - {metric: hysteresis_percent, max: 2.0, source: Table 16}   # profile: X limits it
+
+Profiles (issue 18, docs/campaign.md): `thesis` runs the thesis's PI (THESIS_GAINS, Section
+4.3, the unit reading in docs/campaign.md) and reads hysteresis the thesis's way (the check
+metric hysteresis_percent is evaluated on hysteresis_thesis_percent); `tuned` runs the
+scenario's own pi_controller gains, the project's tuning.
 
 Unknown keys, wrong types and missing fields raise ScenarioError with one line that
 names the file, the key and what was expected.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import os
 
 import yaml
@@ -34,7 +41,16 @@ from .core.bouc_wen import NAMED_SETS
 NODE_NAMES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator',
               'pi_controller', 'hysteresis_analyzer')
 ANALYSIS_KINDS = ('cycles', 'step', 'chirp')
-CHECK_KEYS = {'metric', 'max', 'min', 'source'}
+CHECK_KEYS = {'metric', 'max', 'min', 'source', 'profile'}
+PROFILES = ('thesis', 'tuned')
+# Section 4.3: the LabVIEW PI "K_p 0.05 and K_i 250" (printed as um/V), read as amplifier-
+# input volts per um (per um s for K_i): the NI output drives the LA75C, gain 20, so at
+# the piezo kp = 0.05 x 20 V/um = 1e6 V/m and ki = 250 x 20 V/(um s) = 5e9 V/(m s)
+# (docs/campaign.md has the readings considered).
+THESIS_GAINS = {'kp': 0.05 * 20.0 * 1e6, 'ki': 250.0 * 20.0 * 1e6}
+# Those gains ring below a few kHz in discrete time (ki x stroke gain x d / rate = 0.33 at
+# 5 kHz, 1.65 at 1 kHz): thesis-profile runs step at least this fast (docs/campaign.md).
+THESIS_MIN_RATE_HZ = 5000.0
 
 
 class ScenarioError(ValueError):
@@ -58,11 +74,14 @@ class Scenario:
     quick: bool = False
     bouc_wen_set: str = ''
     time_mode: str = 'lockstep'
+    profiles: list = field(default_factory=lambda: ['thesis'])
+    identifies: bool = False
 
     def as_dict(self):
         return {k: getattr(self, k) for k in (
             'name', 'reproduces', 'description', 'control_rate_hz', 'nodes', 'analysis',
-            'checks', 'thesis', 'seed', 'quick', 'bouc_wen_set', 'time_mode')}
+            'checks', 'thesis', 'seed', 'quick', 'bouc_wen_set', 'time_mode', 'profiles',
+            'identifies')}
 
 
 _FIELDS = {
@@ -70,6 +89,7 @@ _FIELDS = {
     'control_rate_hz': (float, True), 'nodes': (dict, True), 'analysis': (dict, True),
     'checks': (list, False), 'thesis': (dict, False), 'seed': (int, False),
     'quick': (bool, False), 'bouc_wen_set': (str, False), 'time_mode': (str, False),
+    'profiles': (list, False), 'identifies': (bool, False),
 }
 
 
@@ -165,6 +185,15 @@ def load(path):
                 not set(check) <= CHECK_KEYS or not ({'max', 'min'} & set(check)):
             raise ScenarioError(f'{where}: checks[{i}]: expected {{metric, max|min, source}}, '
                                 f'got {check!r}')
+    profiles = data.get('profiles', ['thesis'])
+    if not profiles or any(p not in PROFILES for p in profiles) or \
+            len(set(profiles)) != len(profiles):
+        raise ScenarioError(f'{where}: profiles: expected distinct names out of '
+                            f'{", ".join(PROFILES)}, got {profiles!r}')
+    for i, check in enumerate(data.get('checks', [])):
+        if 'profile' in check and check['profile'] not in profiles:
+            raise ScenarioError(f'{where}: checks[{i}].profile: expected one of '
+                                f'{", ".join(profiles)}, got {check["profile"]!r}')
     bw_set = data.get('bouc_wen_set', '')
     if bw_set and bw_set not in NAMED_SETS:
         raise ScenarioError(f'{where}: bouc_wen_set: expected one of '
@@ -176,13 +205,37 @@ def load(path):
     return Scenario(path=path, **{k: data[k] for k in data})
 
 
-def node_parameters(scenario):
-    """Return the per-node parameter dicts this scenario sets (before graph defaults)."""
+def for_profile(scenario, profile):
+    """Return the scenario as run under this profile.
+
+    `thesis` closed-loop runs step at least THESIS_MIN_RATE_HZ (open-loop and
+    feedforward runs have no PI to ring).
+    """
+    mode = scenario.nodes.get('pi_controller', {}).get('mode', 'pi_feedforward')
+    if profile == 'thesis' and mode in ('pi', 'pi_feedforward') and \
+            scenario.control_rate_hz < THESIS_MIN_RATE_HZ:
+        return replace(scenario, control_rate_hz=THESIS_MIN_RATE_HZ)
+    return scenario
+
+
+def node_parameters(scenario, profile=None, compensator=None):
+    """Return the per-node parameter dicts this scenario sets (before graph defaults).
+
+    ``profile`` 'thesis' replaces the PI gains by THESIS_GAINS; ``compensator`` (a dict of
+    bouc_wen_* values, e.g. from the campaign's identification run) is the compensator's
+    model where the scenario does not set one itself.
+    """
     nodes = {n: dict(v) for n, v in scenario.nodes.items()}
+    if profile == 'thesis':
+        nodes.setdefault('pi_controller', {}).update(THESIS_GAINS)
     if scenario.bouc_wen_set:
+        # The compensator's model only: the plant is the one default plant (issue 18), and
+        # a compensator holding the plant's own set would invert it exactly.
         p = NAMED_SETS[scenario.bouc_wen_set]
-        for node in ('plant_simulator', 'bouc_wen_compensator'):
-            for k in ('A', 'B', 'C', 'd', 'n'):
-                nodes.setdefault(node, {}).setdefault(f'bouc_wen_{k}', float(getattr(p, k)))
+        for k in ('A', 'B', 'C', 'd', 'n'):
+            nodes.setdefault('bouc_wen_compensator', {}).setdefault(f'bouc_wen_{k}',
+                                                                    float(getattr(p, k)))
+    for k, v in (compensator or {}).items():
+        nodes.setdefault('bouc_wen_compensator', {}).setdefault(k, float(v))
     nodes.setdefault('plant_simulator', {})['seed'] = int(scenario.seed)
     return nodes

@@ -33,28 +33,51 @@ def _summary(d):
         return json.load(f)
 
 
-def test_subset_passes_in_both_modes(campaigns):
+def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns):
+    from piezo_flapper_ros.core.plant import PlantParams
+    mounted = PlantParams().mounted_bouc_wen
     for processes, (code, d) in campaigns.items():
-        assert code == 0, f'campaign failed (processes={processes})'
         s = _summary(d)
-        assert s['passed'] and len(s['runs']) == len(SUBSET)
+        # The identification run first, then each scenario under both profiles.
+        names = [r['scenario'] for r in s['runs']]
+        assert names == ['identification_bare_apa_1hz', 'table16_10hz_pi_comp_thesis',
+                         'table16_10hz_pi_comp_tuned', 'section44_step_thesis',
+                         'section44_step_tuned'], names
+        # The exit status is the checks' verdict (the thesis profile at 10 Hz PI + comp.
+        # misses its x1.5 band on this plant, docs/campaign.md section 0).
+        assert code == (experiment.EXIT_OK if s['passed'] else experiment.EXIT_CHECK_FAILED)
         runs = {r['scenario']: r for r in s['runs']}
-        # Table 16 test 6: at or below the thesis's 2 %.
-        hys = runs['table16_10hz_pi_comp']['figures'][0]
+        assert runs['identification_bare_apa_1hz']['passed']
+        # The compensator is identify's fit to the bare-APA run, never the plant's own
+        # (mounted) set: A within 1 % of Table 12, 25 % above the assembly's.
+        comp = s['identified_compensator']['values']
+        assert comp['bouc_wen_A'] == pytest.approx(PlantParams().bouc_wen.A, rel=0.01)
+        assert comp['bouc_wen_A'] > 1.3 * mounted.A
+        with open(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'report.json')) as f:
+            report = json.load(f)
+        assert report['profile'] == 'tuned' and report['compensator'] == comp
+        # Table 16 test 6, tuned: at or below the thesis's 2 % (simulate: 0.98 %).
+        assert runs['table16_10hz_pi_comp_tuned']['passed']
+        hys = runs['table16_10hz_pi_comp_tuned']['figures'][0]
         assert hys['metric'] == 'hysteresis_percent' and hys['ours'] <= 2.0
-        # Table 7 on the step: every check passed (rise < 2 ms, settling < 5 ms, ...).
-        step = {c['metric']: c for c in runs['section44_step']['checks']}
+        # The thesis profile is read the thesis's way.
+        th = runs['table16_10hz_pi_comp_thesis']
+        assert th['profile'] == 'thesis'
+        assert th['figures'][0]['ours'] == pytest.approx(th['hysteresis_thesis_percent'])
+        # Table 7 on the step, tuned: every check passed (rise < 2 ms, settling < 5 ms).
+        step = {c['metric']: c for c in runs['section44_step_tuned']['checks']}
         assert step['rise_time_s']['measured'] < 2e-3
         assert step['settling_time_s']['measured'] < 5e-3
         assert os.path.isfile(os.path.join(d, 'campaign.md'))
-        assert os.path.isdir(os.path.join(d, 'table16_10hz_pi_comp', 'bag'))
-        assert os.path.isfile(os.path.join(d, 'table16_10hz_pi_comp', 'loops.png'))
+        assert os.path.isdir(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'bag'))
+        assert os.path.isfile(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'loops.png'))
 
 
 def test_both_modes_give_the_same_figures(campaigns):
     a = {r['scenario']: r for r in _summary(campaigns[False][1])['runs']}
     b = {r['scenario']: r for r in _summary(campaigns[True][1])['runs']}
-    for name in SUBSET:
+    assert set(a) == set(b)
+    for name in a:
         assert [c['measured'] for c in a[name]['checks']] == \
             [c['measured'] for c in b[name]['checks']]
 

@@ -17,6 +17,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   0), 3 cycles (one inner). Issue 10''s claim: below 1 % hysteresis.'
 thesis:
   hysteresis_percent: 1.0
+profiles: [tuned]
 control_rate_hz: 1000.0
 quick: false
 nodes:

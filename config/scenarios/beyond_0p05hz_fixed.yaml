@@ -14,6 +14,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   the thesis measured with this setup (Table 16 test 2) and Table 5.'
 thesis:
   hysteresis_percent: 1.0
+profiles: [tuned]
 control_rate_hz: 1000.0
 quick: false
 nodes:

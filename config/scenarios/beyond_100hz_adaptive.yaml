@@ -18,6 +18,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   Issue 10''s claim: below 1 % hysteresis.'
 thesis:
   hysteresis_percent: 1.8
+profiles: [tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:

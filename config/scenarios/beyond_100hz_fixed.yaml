@@ -21,6 +21,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   Table 5''s 3 % here (core figure ~4 %), the gap issue 10 addresses.'
 thesis:
   hysteresis_percent: 1.8
+profiles: [tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:

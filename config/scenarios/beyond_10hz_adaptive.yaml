@@ -12,6 +12,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   below 1 % hysteresis.'
 thesis:
   hysteresis_percent: 2.0
+profiles: [tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:

@@ -12,6 +12,7 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   test 4) and Table 5.'
 thesis:
   hysteresis_percent: 1.5
+profiles: [tuned]
 control_rate_hz: 10000.0
 quick: false
 nodes:

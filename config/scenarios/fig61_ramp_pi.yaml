@@ -9,6 +9,7 @@ description: The ramp of Fig. 59 in flapper metres with the PI controller on the
   down to 2e9 V/(m s) (the default 5e9 is tuned for 10 kHz; a 20 s ramp needs no kHz bandwidth).
 thesis:
   hysteresis_percent: 1.2
+profiles: [thesis, tuned]
 control_rate_hz: 2000.0
 nodes:
   reference_generator:
@@ -25,5 +26,6 @@ analysis:
   kind: cycles
 checks:
 - metric: hysteresis_percent
+  profile: tuned
   max: 1.2
   source: Fig. 61

@@ -11,6 +11,7 @@ description: 'The thesis''s chirp: 0.1-100 Hz in 100 s, closed loop, 1 um around
   sweep stops there.'
 thesis:
   bandwidth_3db_hz: 100.0
+profiles: [thesis, tuned]
 control_rate_hz: 2000.0
 nodes:
   reference_generator:
@@ -33,5 +34,6 @@ analysis:
   kind: chirp
 checks:
 - metric: bandwidth_3db_hz
+  profile: tuned
   min: 100.0
   source: Section 4.4 / Fig. 70

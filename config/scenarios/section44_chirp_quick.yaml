@@ -11,6 +11,7 @@ description: 'A short closed-loop sweep, 1-300 Hz in 2 s at 1 um around 7.5 um, 
   above -3 dB at 100 Hz.'
 thesis:
   bandwidth_3db_hz: 100.0
+profiles: [thesis, tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:
@@ -33,5 +34,6 @@ analysis:
   kind: chirp
 checks:
 - metric: bandwidth_3db_hz
+  profile: tuned
   min: 150.0
   source: Table 7

@@ -11,6 +11,7 @@ description: Closed-loop step of 10 um at the flapper at t = 2 ms, PI on the str
   (a 1 kHz laser would quantise the rise time to 1 ms).
 thesis:
   rise_time_s: 0.00115
+profiles: [thesis, tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:
@@ -31,14 +32,18 @@ analysis:
   kind: step
 checks:
 - metric: rise_time_s
+  profile: tuned
   max: 0.002
   source: Table 7
 - metric: settling_time_s
+  profile: tuned
   max: 0.005
   source: Table 7
 - metric: overshoot_percent
+  profile: tuned
   max: 10.0
   source: Table 7
 - metric: undershoot_percent
+  profile: tuned
   max: 1.0
   source: Table 7

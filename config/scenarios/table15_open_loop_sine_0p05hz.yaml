@@ -26,6 +26,9 @@ nodes:
     cycles: 3
   pi_controller:
     mode: open_loop
+  plant_simulator:
+    # Section 4.2: Table 15 was measured "at free condition", the bare APA.
+    flapper_mounted: false
   hysteresis_analyzer:
     input_signal: piezo_voltage
     hysteresis_limit_percent: 100.0

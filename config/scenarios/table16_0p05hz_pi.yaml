@@ -11,6 +11,7 @@ description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 0.05 Hz, PI 
   V/(m s) (still a ~50 Hz loop, far above 0.05 Hz).'
 thesis:
   hysteresis_percent: 1.3
+profiles: [thesis, tuned]
 control_rate_hz: 1000.0
 quick: false
 nodes:
@@ -28,8 +29,10 @@ analysis:
   kind: cycles
 checks:
 - metric: hysteresis_percent
+  profile: tuned
   max: 1.3
   source: Table 16 test 1
 - metric: hysteresis_percent
+  profile: tuned
   max: 3.0
   source: Table 5

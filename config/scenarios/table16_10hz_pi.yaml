@@ -11,6 +11,7 @@ description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI al
   loop''s phase lag at 10 Hz, which is what the compensator removes.'
 thesis:
   hysteresis_percent: 7.0
+profiles: [thesis, tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:
@@ -27,5 +28,6 @@ analysis:
   kind: cycles
 checks:
 - metric: hysteresis_percent
+  profile: tuned
   max: 7.0
   source: Table 16 test 5

@@ -9,6 +9,7 @@ description: Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI wit
   4.3); ours must be at or below it.
 thesis:
   hysteresis_percent: 2.0
+profiles: [thesis, tuned]
 control_rate_hz: 10000.0
 quick: true
 nodes:
@@ -25,8 +26,10 @@ analysis:
   kind: cycles
 checks:
 - metric: hysteresis_percent
+  profile: tuned
   max: 2.0
   source: Table 16 test 6
 - metric: hysteresis_percent
+  profile: tuned
   max: 3.0
   source: Table 5

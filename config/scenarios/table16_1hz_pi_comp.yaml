@@ -10,6 +10,7 @@ description: Closed loop, 0-15 um sine at the flapper, 5 cycles at 1 Hz, PI with
   4.3); ours must be at or below it. Run at 5 kHz, where the default gains still meet Table 7 (docs/model.md).
 thesis:
   hysteresis_percent: 1.5
+profiles: [thesis, tuned]
 control_rate_hz: 5000.0
 quick: false
 nodes:
@@ -26,8 +27,10 @@ analysis:
   kind: cycles
 checks:
 - metric: hysteresis_percent
+  profile: tuned
   max: 1.5
   source: Table 16 test 4
 - metric: hysteresis_percent
+  profile: tuned
   max: 3.0
   source: Table 5

@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from .adaptive import AdaptiveSettings, DriveAdaptiveInverse, settings_for_plant
+from .bouc_wen import BoucWenParams
 from .compensator import InverseBoucWen, ReferencePreview
 from .pi import PIController, PIGains
 
@@ -214,6 +215,9 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     from .plant import Plant     # here: pi_controller imports this module for LoopController
     plant = Plant(plant_params)
     p = plant.params
+    # The compensator's model is its own (the compensator node's default, Table 12, unless
+    # given): never the plant's set, which it would invert exactly (issue 18).
+    compensator_params = compensator_params or BoucWenParams()
     changes = sorted(plant_changes, key=lambda c: c[0])
     ctrl = LoopController(gains, mode)
     g = ctrl.pi.gains
@@ -222,11 +226,11 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
         settings = adaptive
         if not isinstance(adaptive, AdaptiveSettings):
             settings = settings_for_plant(p, rate_hz)
-        comp = DriveAdaptiveInverse(compensator_params or p.bouc_wen, p.stroke_gain,
+        comp = DriveAdaptiveInverse(compensator_params, p.stroke_gain,
                                     g.u_min, g.u_max, settings, charge_factor,
                                     plant.drive_mode)
     elif need_ff:
-        comp = InverseBoucWen(compensator_params or p.bouc_wen, p.stroke_gain,
+        comp = InverseBoucWen(compensator_params, p.stroke_gain,
                               g.u_min, g.u_max)
     preview = ReferencePreview(lead_periods)
     dt = 1.0 / rate_hz
