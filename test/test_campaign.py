@@ -38,11 +38,12 @@ def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns):
     mounted = PlantParams().mounted_bouc_wen
     for processes, (code, d) in campaigns.items():
         s = _summary(d)
-        # The identification run first, then each scenario under both profiles.
+        # The identification run first, then each scenario (file order) under both
+        # profiles.
         names = [r['scenario'] for r in s['runs']]
-        assert names == ['identification_bare_apa_1hz', 'table16_10hz_pi_comp_thesis',
-                         'table16_10hz_pi_comp_tuned', 'section44_step_thesis',
-                         'section44_step_tuned'], names
+        assert names == ['identification_bare_apa_1hz', 'section44_step_thesis',
+                         'section44_step_tuned', 'table16_10hz_pi_comp_thesis',
+                         'table16_10hz_pi_comp_tuned'], names
         # The exit status is the checks' verdict (the thesis profile at 10 Hz PI + comp.
         # misses its x1.5 band on this plant, docs/campaign.md section 0).
         assert code == (experiment.EXIT_OK if s['passed'] else experiment.EXIT_CHECK_FAILED)
