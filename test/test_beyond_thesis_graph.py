@@ -15,7 +15,7 @@ from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.bouc_wen import NAMED_SETS
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import inner_mean
-from piezo_flapper_ros.core.plant import PlantParams
+from piezo_flapper_ros.core.plant import MODEL_TERMS, PlantParams
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
 from piezo_flapper_ros.nodes.common import stamp_to_ns
@@ -84,7 +84,8 @@ def _plant_status(diags):
 @pytest.mark.parametrize('processes', [False, True], ids=['composed', 'processes'])
 def test_adaptive_compensator_node_finds_the_plant_set_and_beats_the_fixed_one(processes):
     f, cycles = 10.0, 4
-    plant = _bw(PLANT_SET)
+    # The stack is PLANT_SET itself (assembly terms neutral): the estimate must find it.
+    plant = {**_bw(PLANT_SET), **MODEL_TERMS}
     fixed, _ = _run(_params(f, cycles, {**_bw(SEED)}, plant), f, cycles)
     adapt, _ = _run(_params(f, cycles, {**_bw(SEED), 'adaptive': True}, plant), f, cycles,
                     processes=processes, topics=('compensator_estimate',))
@@ -198,7 +199,10 @@ def _laser(col):
 
 # 100 Hz on the rate-dependent plant, laser and analysis on every 10 kHz step (as the
 # beyond_100hz_* scenarios).
-_FAST = {'rate_dependent': True, 'laser_rate_hz': 0.0}
+# Issue 10's claims on the model they were made for: the assembly terms of issue 18 (the
+# flapper's play, 1.3 % of the stroke, below any compensator on the stack) neutral; the
+# campaign's beyond_* runs show them on the default plant (docs/campaign.md).
+_FAST = {'rate_dependent': True, 'laser_rate_hz': 0.0, **MODEL_TERMS}
 
 
 def _fast_params(cycles, compensator):
