@@ -11,9 +11,10 @@ No launch file: the runner starts the five nodes itself (composed in one process
 process each with --processes), waits for the whole graph, records every topic into
 <out>/<name>/bag, starts the held plant over its parameter service, runs the scenario in
 simulated time, stops everything and analyses the bag into report.json/report.md/plots.
-Exit status: 0 all checks pass, 1 a check failed, 2 bad input, 3 the run failed (a
-timeout), 4 a node process died (the one line names it: node, pid, signal; the bag is
-closed and readable, <out>/<name>/fault.json says what was recorded; docs/faults.md).
+Exit status: 0 all checks pass, 1 a check failed, 2 bad input, 3 the run failed (it
+stalled: no step for --timeout s, 120 by default), 4 a node process died (the one line
+names it: node, pid, signal; the bag is closed and readable, <out>/<name>/fault.json says
+what was recorded; docs/faults.md).
 """
 
 import argparse
@@ -146,6 +147,9 @@ def evaluate_checks(checks, report, sweep_top_hz=None):
     return out
 
 
+STALL_TIMEOUT_S = 120.0
+
+
 def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=None,
         profile=None, compensator=None):
     """Run one scenario; return its report dict (also written to <out_dir>/<name>/).
@@ -172,8 +176,10 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     os.makedirs(run_dir, exist_ok=True)
     steps = int(round(ref.duration * sc.control_rate_hz))
     dt_ns = int(round(1e9 / sc.control_rate_hz))
-    # Generous: the slowest mode measured here runs ~300 steps/s.
-    timeout = timeout or max(120.0, steps / 100.0)
+    # A stall limit, not a run time: the plant's own watchdog acts after
+    # lockstep_watchdog_s (5 s), so a loop silent this long is stuck, while a loaded host
+    # only makes a run slower (a 3,000-step run at 22 steps/s hit a 120 s run limit).
+    timeout = timeout or STALL_TIMEOUT_S
     client = Client(f'experiment_{os.getpid()}')
     graph = Graph(params, processes=processes, log_dir=run_dir if processes else None)
     recorder = None
@@ -313,7 +319,8 @@ def main(argv=None):
     ap.add_argument('--out', required=True, help='output folder; the run goes in <out>/<name>')
     ap.add_argument('--processes', action='store_true',
                     help='one process per node instead of all composed in this one')
-    ap.add_argument('--timeout', type=float, default=None, help='wall-time limit of the run, s')
+    ap.add_argument('--timeout', type=float, default=None,
+                    help='the run fails when no step arrives for this long, s')
     ap.add_argument('--profile', choices=scn.PROFILES, default=None,
                     help="controller profile (default: the scenario's first; docs/campaign.md)")
     args = ap.parse_args(argv)

@@ -6,6 +6,7 @@ the nodes share one context and one executor on a background thread; as processe
 each node is `python -m piezo_flapper_ros.nodes.<node> --ros-args --params-file ...`.
 """
 
+import math
 import os
 import signal
 import subprocess
@@ -472,10 +473,12 @@ class Collector:
 def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, linger_s=None):
     """Start the held plant and spin until the measurement stamped end_ns has arrived.
 
-    on_progress(t_sim_s) is called about twice a second. Raises TimeoutError, or
-    NodeDied (a RuntimeError naming the node, its pid and signal) as soon as a node
-    process exits, instead of waiting forever. Before raising NodeDied it goes on
-    spinning while the plant is alive, for at most `linger_s` s of wall time (default:
+    on_progress(t_sim_s) is called about twice a second. Raises TimeoutError when no
+    new step has arrived for `timeout` s (a stall, not a slow host: a loaded machine
+    only makes a run take longer), or NodeDied (a RuntimeError naming the node, its
+    pid and signal) as soon as a node process exits, instead of waiting forever. Before
+    raising NodeDied it goes on spinning while the plant is alive, for at most
+    `linger_s` s of wall time (default:
     the plant's lockstep_watchdog_s + 1 s), until the plant has raised its fault and
     its piezo voltage has reached safe_voltage: the safe state lands in what is
     recorded (docs/faults.md).
@@ -506,22 +509,29 @@ def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger
     if not ok[0][0]:
         raise RuntimeError(f'could not start the plant: {ok[0][1]}')
     next_report = [time.monotonic()]
+    seen = [collector.last_stamp_ns, time.monotonic()]
 
     def finished():
-        if on_progress is not None and time.monotonic() >= next_report[0]:
+        now = time.monotonic()
+        if on_progress is not None and now >= next_report[0]:
             next_report[0] += 0.5
             on_progress(max(collector.last_stamp_ns, 0) * 1e-9)
-        return collector.last_stamp_ns >= end_ns or bool(graph.dead())
+        if collector.last_stamp_ns != seen[0]:
+            seen[:] = [collector.last_stamp_ns, now]
+        return (collector.last_stamp_ns >= end_ns or bool(graph.dead())
+                or now - seen[1] > timeout)
 
-    done = client.spin_until(finished, timeout)
+    client.spin_until(finished, math.inf)
+    done = collector.last_stamp_ns >= end_ns
     if graph.dead():
         deaths = graph.deaths()
         t_sim = max(collector.last_stamp_ns, 0) * 1e-9
         _linger(client, graph, collector, linger_s, faults)
         raise NodeDied(deaths, t_sim)
     if not done:
-        raise TimeoutError(f'run did not reach t = {end_ns * 1e-9:.6g} s within {timeout} s '
-                           f'(last step {collector.last_stamp_ns * 1e-9:.6g} s)')
+        raise TimeoutError(f'run stalled: no step for {timeout} s before t = '
+                           f'{end_ns * 1e-9:.6g} s (last step '
+                           f'{collector.last_stamp_ns * 1e-9:.6g} s)')
 
 
 def _linger(client, graph, collector, linger_s, faults):
