@@ -20,7 +20,7 @@ from piezo_flapper_ros.bag.reader import decode_joint_state, open_bag
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.graph import (Client, Collector, Graph, graph_parameters, NODES,
                                      NodeDied, SAFE_VOLTAGE_TOL_V)
-from senders import BySender
+from records import BySender
 
 RATE = 10000.0                  # Hz: the rate the default PI gains are tuned for
 DT_NS = 100_000

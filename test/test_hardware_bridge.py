@@ -40,6 +40,7 @@ from piezo_flapper_ros.nodes.common import stamp_to_ns
 from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
 from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
+from records import spin_until_quiet
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 500.0           # Hz, module docstring
@@ -255,19 +256,6 @@ def _drives_by_sample(msgs, t0_ns, n):
     return drives
 
 
-def _settled(client, collector, topic, quiet_s=2.0, deadline_s=60.0):
-    """Spin until `topic` has had no new message for quiet_s (the run is over: none is
-    in flight once the last sample's drive is in), at most deadline_s."""
-    seen = [-1, time.monotonic()]
-
-    def quiet():
-        n = len(collector.messages[topic])
-        if n != seen[0]:
-            seen[:] = [n, time.monotonic()]
-        return time.monotonic() - seen[1] >= quiet_s
-    client.spin_until(quiet, deadline_s)
-
-
 def _run_scenario(tmp_path, plant):
     """Run the point once on `plant`; return (analysis, diagnostics, timing, drives).
 
@@ -316,8 +304,8 @@ def _run_scenario(tmp_path, plant):
         assert done, f'{plant}: run did not finish; last diagnostics {diag.last}'
         # No timing is judged here: the analyzer's last cycle and the last drives are
         # waited for until their topics go quiet (a loaded host only makes that later).
-        _settled(client, collector, 'analysis')
-        _settled(client, record, 'drive')
+        spin_until_quiet(client, lambda: len(collector.messages['analysis']))
+        spin_until_quiet(client, lambda: len(record.messages['drive']))
         if plant == 'plant_simulator':
             assert client.spin_until(
                 lambda: len(record.messages['applied_drive']) >= steps, 60.0), \
@@ -468,7 +456,7 @@ def _timing(d):
     return out
 
 
-def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False):
+def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False, faults=0):
     """Check one run against the core, exactly and whatever its timing; return figures.
 
     1. The analyzer's figures are the physics of the commands the stack got (transport
@@ -481,7 +469,8 @@ def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False):
     3. The command in force over each interval is the drive of the sample it answers,
        unless the bridge's safety gate acted (``gate_acted``: a timeout's safe voltage,
        an e-stop, a slew limit; counted on its diagnostics). An ``estop`` is explained
-       by the physics: the replayed laser left the window.
+       by the physics: the replayed laser left the window. ``faults``: the run's
+       command timeouts (its diagnostics).
     """
     volts, answered, published = timing
     taken = np.isfinite(drives)
@@ -492,7 +481,9 @@ def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False):
     # Cycles the analyzer closed before the end of the record (it may close the last
     # one without its last sample).
     good = sorted(i for i in h if START_N + (i + 1) * PERIOD_N < steps)
-    assert good, f'{name}: the analyzer closed no cycle: {sorted(h)}'
+    # A cycle a command timeout touched is dropped by the analyzer (the safe voltage is
+    # no closed loop): a run the host starved into faults in every cycle may close none.
+    assert good or faults, f'{name}: the analyzer closed no cycle, with no fault: {sorted(h)}'
     assert set(good) <= set(replay), (sorted(h), sorted(replay))
     assert np.allclose([replay[i] for i in good], [h[i] for i in good], rtol=0.0, atol=1e-6)
     assert np.isnan(u[~taken]).all() and np.isfinite(u[taken]).all()
@@ -542,8 +533,10 @@ def test_table16_1hz_on_simulator_and_on_bridge_is_the_core_loop_under_each_runs
     lat_br, lat_sim = _timing(d_br), _timing(d_sim)
     gate = sum(int(d_br.get(k, 0)) for k in ('timeouts', 'estops', 'slew_limited_commands'))
     h_br = _explained('bridge', an_br, timing_br, drives_br, steps, gate > 0,
-                      estop=int(d_br['estops']) > 0)
-    h_sim = _explained('simulator', an_sim, timing_sim, drives_sim, steps, False)
+                      estop=int(d_br['estops']) > 0,
+                      faults=int(d_br['timeouts']) + int(d_br['estops']))
+    h_sim = _explained('simulator', an_sim, timing_sim, drives_sim, steps, False,
+                       faults=int(d_sim['timeouts']))
     # The ideal loop: every sample published and answered, every drive in force over its
     # own interval.
     every = np.ones(n, dtype=bool)

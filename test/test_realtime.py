@@ -30,7 +30,7 @@ from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes.common import (entry, joint_state, lockstep_publisher,
                                             lockstep_subscription, RUN_TIME, stamp_to_ns)
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
-from senders import BySender
+from records import BySender, spin_until_quiet
 
 RATE = 500.0                 # Hz, module docstring
 F = 1.0                      # Hz, Table 16's middle point
@@ -398,14 +398,7 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
             lambda: back.poll() and int(diag.last.get('steps', -1)) >= steps, 90.0), diag.last
         # The analyzer's backlog: what it received it publishes, however late the host
         # lets it (its topic going quiet for 2 s, after the loop has stopped).
-        quiet = [-1, time.monotonic()]
-
-        def settled():
-            n = len(col.messages['analysis'])
-            if n != quiet[0]:
-                quiet[:] = [n, time.monotonic()]
-            return time.monotonic() - quiet[1] >= 2.0
-        client.spin_until(settled, 60.0)
+        spin_until_quiet(client, lambda: len(col.messages['analysis']))
     finally:
         graph.stop()
         client.close()

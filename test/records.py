@@ -1,9 +1,12 @@
-"""Messages of a topic by the publisher that sent them (test helper, not a test module).
+"""What a run recorded, read without wall-clock bounds (test helpers, not a test module).
 
 A node SIGKILLed and the one started in its place are two publishers of its topics: which
 message is whose is then in the run's own record (the publisher GID of each message),
-whatever gaps or lags the host's load made.
+whatever gaps or lags the host's load made. And a topic has delivered what it will once
+it has gone quiet after the run.
 """
+
+import time
 
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
@@ -32,3 +35,19 @@ class BySender:
             msgs = [deserialize_message(c, JointState) for c in chunks]
             out.append({stamp_to_ns(m.header.stamp): m.effort[0] for m in msgs})
         return sorted(out, key=min)
+
+
+def spin_until_quiet(client, count, quiet_s=2.0, deadline_s=60.0):
+    """Spin until count() has not changed for quiet_s (at most deadline_s).
+
+    After a run has stopped nothing new is published: what is still in flight has come
+    once the topic is quiet, however late a loaded host delivers it.
+    """
+    seen = [None, time.monotonic()]
+
+    def quiet():
+        n = count()
+        if n != seen[0]:
+            seen[:] = [n, time.monotonic()]
+        return time.monotonic() - seen[1] >= quiet_s
+    client.spin_until(quiet, deadline_s)
