@@ -99,6 +99,7 @@ def pytest_runtest_protocol(item, nextitem):
 # (`_el`/`_sl`) is flocked by a live process; a SIGKILLed node leaves them unlocked.
 _SHM = '/dev/shm'
 _SHM_LOCK = re.compile(r'^fastdds_(?:[0-9a-z]{16}|port\d{1,5})_[es]l$')
+_SHM_PORT = re.compile(r'^fastdds_port\d{1,5}$')
 _shm_before = set()
 
 
@@ -122,11 +123,17 @@ def remove_stale_shm(before):
     """Remove the unlocked Fast DDS files not in `before`; return how many went.
 
     Only files that appeared since `before` was taken, and only those no live process
-    holds: what the suite's killed nodes left, never another program's.
+    holds (a lock file not flocked, or a port left without one): what the suite's
+    killed nodes left, never another program's.
     """
     removed = 0
-    for name in sorted(_shm_names() - before):
-        if not _SHM_LOCK.match(name) or not _unlocked(os.path.join(_SHM, name)):
+    now = _shm_names()
+    for name in sorted(now - before):
+        if _SHM_PORT.match(name) and not {name + '_el', name + '_sl'} & now:
+            # A port whose lock file is gone already (seen: 147 of them after runs that
+            # SIGKILLed nodes): nobody can hold it.
+            name += '_el'
+        elif not _SHM_LOCK.match(name) or not _unlocked(os.path.join(_SHM, name)):
             continue
         base = name[:-3]
         for victim in (base, name, f'sem.{base}_mutex'):

@@ -87,8 +87,8 @@ def test_stale_fast_dds_files_go_and_live_or_older_ones_stay():
 
     Three segments as Fast DDS lays them out (the segment, its `_el` lock file): one
     left unlocked (its owner died), one whose lock is held (a live process), one that
-    was there before the run. And a port with its mutex, unlocked. Only the unlocked
-    new ones may go.
+    was there before the run. A port with its mutex, unlocked, and one left without a
+    lock file. Only the dead new ones may go.
     """
     import fcntl
 
@@ -99,6 +99,10 @@ def test_stale_fast_dds_files_go_and_live_or_older_ones_stay():
     older = {names['c'], names['c'] + '_el'}
     made = [n + s for n in names.values() for s in ('', '_el')]
     made += [port, port + '_el', f'sem.{port}_mutex']
+    # A port left without its lock file (as seen after runs that SIGKILLed nodes).
+    lone = f'fastdds_port{int(tag[4:8], 16) % 90000 + 10000}'
+    if lone != port:
+        made += [lone, f'sem.{lone}_mutex']
     for n in made:
         open(os.path.join('/dev/shm', n), 'w').close()
     before = (set(os.listdir('/dev/shm')) - set(made)) | older
@@ -107,10 +111,11 @@ def test_stale_fast_dds_files_go_and_live_or_older_ones_stay():
     try:
         # (flock locks belong to the open file: the one held above blocks this process's
         # own check too, as another process's would.)
-        assert remove_stale_shm(before) == 5     # the dead segment (2 files), port (3)
+        # The dead segment (2 files), port (3) and lone port (2).
+        assert remove_stale_shm(before) == (7 if lone != port else 5)
         left = set(os.listdir('/dev/shm'))
         assert not {names['a'], names['a'] + '_el', port, port + '_el',
-                    f'sem.{port}_mutex'} & left
+                    f'sem.{port}_mutex', lone, f'sem.{lone}_mutex'} & left
         # The live and the older ones stayed.
         assert {names['b'], names['b'] + '_el'} | older <= left
     finally:
