@@ -75,7 +75,6 @@ def test_ament_index_and_data_files(prefix):
 
 @pytest.mark.parametrize('exe', sorted(NODES))
 def test_ros2_run_starts_node_and_param_reads_back(prefix, exe):
-    from piezo_flapper_ros.graph import Client
     found = _find_prefix('piezo_flapper_ros', str(prefix))
     path = os.path.join(found, 'lib', 'piezo_flapper_ros', exe)
     assert os.path.isfile(path) and os.access(path, os.X_OK), path
@@ -84,7 +83,13 @@ def test_ros2_run_starts_node_and_param_reads_back(prefix, exe):
     proc = subprocess.Popen([path, '--ros-args', '-r', f'__node:={name}', '-p',
                              f'{param}:={value}'], env=_env(prefix),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    client = Client('install_probe')
+    _reads_back_and_stops(proc, name, param, value, 'install_probe')
+
+
+def _reads_back_and_stops(proc, name, param, value, probe):
+    """The node answers `param` over its parameter service, then ends cleanly on Ctrl-C."""
+    from piezo_flapper_ros.graph import Client
+    client = Client(probe)
     try:
         got = client.get_parameters(f'/{name}', [param], timeout=30.0)
         assert got[param] == value
@@ -165,23 +170,10 @@ def test_tools_run_elsewhere_without_ament_prefix_path(prefix, tmp_path, exe, ar
 
 @pytest.mark.parametrize('exe', sorted(NODES))
 def test_node_starts_elsewhere_without_ament_prefix_path(prefix, tmp_path, exe):
-    from piezo_flapper_ros.graph import Client
     path = os.path.join(str(prefix), 'lib', 'piezo_flapper_ros', exe)
     name = f'{exe}_elsewhere'
     param, value = NODES[exe]
     proc = subprocess.Popen([path, '--ros-args', '-r', f'__node:={name}', '-p',
                              f'{param}:={value}'], cwd=tmp_path, env=_bare_env(prefix),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    client = Client('elsewhere_probe')
-    try:
-        got = client.get_parameters(f'/{name}', [param], timeout=30.0)
-        assert got[param] == value
-    finally:
-        client.close()
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, proc.stdout.read().decode(errors='replace')[-2000:]
+    _reads_back_and_stops(proc, name, param, value, 'elsewhere_probe')
