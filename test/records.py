@@ -19,11 +19,24 @@ class BySender:
 
     def __init__(self, client, topic):
         self.raw = {}       # gid -> [serialised message], in arrival order
+        self.first_seq = {}     # gid -> the writer's sequence number of its first one here
         self.sub = lockstep_subscription(client.node, JointState, topic, self._on, raw=True)
 
     def _on(self, data, info):
-        gid = info.get('publisher_gid') or {}
-        self.raw.setdefault(bytes(gid.get('data', b'')), []).append(data)
+        gid = bytes((info.get('publisher_gid') or {}).get('data', b''))
+        self.first_seq.setdefault(gid, info.get('publication_sequence_number'))
+        self.raw.setdefault(gid, []).append(data)
+
+    def got_first(self):
+        """[True when this reader has the writer's first message] per sender, as senders().
+
+        A writer that published before this reader matched it (volatile) delivered its
+        later messages only: a restarted node's first messages may be missing here.
+        """
+        order = sorted(self.raw, key=lambda g: min(
+            stamp_to_ns(deserialize_message(c, JointState).header.stamp)
+            for c in self.raw[g]))
+        return [self.first_seq[g] in (1, None) for g in order]
 
     def matched(self):
         return self.sub.get_publisher_count() > 0

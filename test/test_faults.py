@@ -242,6 +242,11 @@ def test_restarted_analyzer_and_controller_resume_the_run(tmp_path):
     assert old and new
     v_plant = {m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec: m.effort[0]
                for m in col.messages['measurement']}
+    if not by_sender.got_first()[1]:
+        # Published before this runner matched the new controller: its first drives, the
+        # ones the join is about, never came here (seen once at a busy core's load).
+        pytest.skip('the restarted controller\'s first drives came before this runner '
+                    'matched it; the join cannot be judged from the drives received')
     first = min(new)
     step = drives[first] - v_plant[first]
     normal = max(abs(drives[b] - drives[a]) for a, b in zip(sorted(old), sorted(old)[1:]))
