@@ -28,7 +28,7 @@ class BySender:
         self.raw.setdefault(gid, []).append(data)
 
     def got_first(self):
-        """[True when this reader has the writer's first message] per sender, as senders().
+        """Return, per sender as senders() orders them, whether its first message came.
 
         A writer that published before this reader matched it (volatile) delivered its
         later messages only: a restarted node's first messages may be missing here.
