@@ -30,7 +30,7 @@ from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, lockstep_publisher, lockstep_subscription,
                      MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param, ParameterSet, run_node,
-                     stamp_to_ns)
+                     STAMP_LEAD_S, StampBound, stamp_to_ns)
 from .plant_simulator import MODEL_SPECS
 from ..core.adaptive import DriveAdaptiveInverse, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
@@ -81,6 +81,9 @@ SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen
     Param('adaptive_delay_steps', 2, 'The feedforward for step j uses the measurements up to '
           'step j minus this (>= the reference lookahead keeps the pipeline full)', '',
           'reference_generator.lookahead_steps', min=0, max=100, read_only=True),
+    Param('max_stamp_lead_s', STAMP_LEAD_S, "A reference stamped more than this ahead of the "
+          "plant's time as this node knows it is refused (pi_controller's parameter)", 's',
+          'docs/faults.md, "Stamps ahead of the plant"', min=1e-4, max=1.0, read_only=True),
 ]
 
 _SETTING_NAMES = {'adaptive_margin': 'margin', 'adaptive_block_v': 'block_v',
@@ -108,7 +111,9 @@ class BoucWenCompensator(Node):
         self.preview = ReferencePreview(v['lead_periods'])
         self.last_ns = None
         self.sent = {}          # stamp ns -> feedforward message, the last few
-        self.guard = InputGuard(self)
+        self.bound = StampBound(self, self.get_parameter('use_sim_time').value,
+                                self.params['max_stamp_lead_s'])
+        self.guard = InputGuard(self, diagnostics=True)
         self.pub = lockstep_publisher(self, JointState, 'feedforward')
         # Adaptive mode: measurements wait here until a feedforward may use them.
         self.meas = {}          # stamp ns -> (piezo V, displacement m)
@@ -116,7 +121,8 @@ class BoucWenCompensator(Node):
         self.ref_stamps = deque(maxlen=v['adaptive_delay_steps'] + 1)
         self.waiting = []       # (stamp ns, displacement m) references held for their data
         self.estimate_pub = self.create_publisher(JointState, 'compensator_estimate', 10)
-        lockstep_subscription(self, JointState, 'reference', self._on_reference)
+        lockstep_subscription(self, JointState, 'reference', self._on_reference
+                              if self.bound.sim_time else self._on_reference_info)
         # Only an adaptive compensator needs the measurement: the fixed one costs the
         # lockstep loop no extra delivery per step.
         self.meas_sub = None
@@ -216,14 +222,19 @@ class BoucWenCompensator(Node):
             t_ns, ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen_d'),
             (p.A, p.B, p.C, p.d)))
 
-    def _on_reference(self, msg):
+    def _on_reference_info(self, msg, info):
+        self._on_reference(msg, info.get('source_timestamp') or None)
+
+    def _on_reference(self, msg, published_ns=None):
         t_ns = stamp_to_ns(msg.header.stamp)
         if t_ns in self.sent:
             # A re-sent step (the plant re-sends a stalled one and the reference generator
             # follows): answer it again, e.g. for a controller that matched us late.
             self.pub.publish(self.sent[t_ns])
             return
-        if not self.guard.stamp(t_ns, self.last_ns):
+        # Bounded by the plant's time as its references show it (lockstep: the /clock): a
+        # forged reference ahead would make every real one look old (issue 22).
+        if not self.guard.stamp(t_ns, self.last_ns, self.bound, published_ns):
             return
         volt = entry(msg, 'reference', 'effort')
         disp = entry(msg, 'reference', 'position')
@@ -235,6 +246,7 @@ class BoucWenCompensator(Node):
         if not math.isfinite(y):
             return      # refused whole; the real reference for this step still counts
         self.last_ns = t_ns
+        self.bound.observe(t_ns, published_ns)
         self.ref_stamps.append(t_ns)
         # The measurement this step's feedforward may use up to (none for the first).
         need = self.ref_stamps[0] if len(self.ref_stamps) == self.ref_stamps.maxlen else None

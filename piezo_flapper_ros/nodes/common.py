@@ -154,8 +154,120 @@ class ParameterSet:
 MAX_DISPLACEMENT_M = 1e-3
 MAX_VOLTAGE_V = 1e3
 # A stamp this far ahead of the node's clock is refused (one bad message must not make
-# every later, correct one look stale).
+# every later, correct one look stale). Only until the node knows the plant's time from
+# accepted stamps; then StampBound's lead applies (docs/faults.md, "Stamps ahead").
 MAX_FUTURE_NS = 1_000_000_000
+# Default of max_stamp_lead_s: above the lockstep plant's /clock period (1 ms), the
+# reference generator's lookahead (2 steps) and a real-time sample's delivery jitter.
+STAMP_LEAD_S = 0.01
+# Real time: fastest the stamps' lead over their publication time may grow (1000 ppm;
+# a crystal's drift is below 100 ppm), however many forged stamps try to push it.
+STAMP_DRIFT = 1e-3
+
+
+class StampBound:
+    """Refuse stamps ahead of what this node knows of the plant's time.
+
+    Lockstep (simulated time): the plant owns /clock and publishes it with its samples,
+    so a stamp may lead the node's clock by at most ``lead_ns`` (its /clock period, the
+    lookahead). Real time: the bridge stamps on the target's clock, which drifts from the
+    host's, so the bound is not the host clock but the lead of a stamp over the time its
+    message was published (the middleware's source timestamp, the publisher's own clock):
+    the largest lead of the last ``window`` accepted samples, each taken in no faster than
+    STAMP_DRIFT allows, plus ``lead_ns``. A forger can push that reference at 1 ms per
+    second at most, and a forgery more than ``lead_ns`` ahead is refused at once. Before
+    the first accepted stamp, and for a message without a publication time (handed over
+    in process), the node's clock + MAX_FUTURE_NS holds (a restarted node, a target that
+    drifted during a long run).
+    """
+
+    def __init__(self, node, sim_time, lead_s=STAMP_LEAD_S, window=64):
+        import collections
+        self.node = node
+        self.sim_time = sim_time
+        self.lead_ns = int(round(lead_s * 1e9))
+        self.leads = collections.deque(maxlen=window)
+        self.last_src = None
+        self.known = False
+
+    def excess(self, t_ns, src_ns=None):
+        """Return how far (ns) t_ns is beyond the bound: > 0 means refuse it."""
+        now = self.node.get_clock().now().nanoseconds
+        if self.sim_time:
+            return t_ns - (now + (self.lead_ns if self.known else MAX_FUTURE_NS))
+        if not src_ns or not self.leads:
+            # No publication time (a message handed over in process): the clock's bound.
+            return t_ns - (now + MAX_FUTURE_NS)
+        return (t_ns - src_ns) - (max(self.leads) + self.lead_ns)
+
+    def observe(self, t_ns, src_ns=None):
+        """Take an accepted stamp as the plant's time (real time: its lead, rate-limited)."""
+        self.known = True
+        if self.sim_time or not src_ns:
+            return
+        src = src_ns
+        lead = t_ns - src
+        if self.leads:
+            grow = STAMP_DRIFT * max(0, src - self.last_src)
+            lead = min(lead, max(self.leads) + int(grow))
+        self.leads.append(lead)
+        self.last_src = src
+
+
+class StampBuffer:
+    """Values by stamp (int ns) waiting to be paired: O(log n) to add, at most ``size``.
+
+    Stamps mostly come in order, so the sorted key list grows at its end. Full, it drops
+    its oldest entry (a step that can no longer complete) and counts it.
+    """
+
+    def __init__(self, size=1024):
+        self.size = size
+        self.values = {}
+        self.keys = []
+        self.dropped = 0
+
+    def __contains__(self, t_ns):
+        return t_ns in self.values
+
+    def __len__(self):
+        return len(self.keys)
+
+    def get(self, t_ns, default=None):
+        return self.values.get(t_ns, default)
+
+    def put(self, t_ns, value):
+        """Hold value for t_ns; return True when the oldest entry was dropped for it."""
+        import bisect
+        dropped = False
+        if t_ns not in self.values:
+            if len(self.keys) >= self.size:
+                del self.values[self.keys.pop(0)]
+                self.dropped += 1
+                dropped = True
+            if not self.keys or t_ns > self.keys[-1]:
+                self.keys.append(t_ns)
+            else:
+                bisect.insort(self.keys, t_ns)
+        self.values[t_ns] = value
+        return dropped
+
+    def count_before(self, t_ns):
+        """Return how many stamps below t_ns are held."""
+        import bisect
+        return bisect.bisect_left(self.keys, t_ns)
+
+    def drop_through(self, t_ns):
+        """Remove every stamp at or before t_ns."""
+        import bisect
+        n = bisect.bisect_right(self.keys, t_ns)
+        for k in self.keys[:n]:
+            del self.values[k]
+        del self.keys[:n]
+
+    def clear(self):
+        self.values.clear()
+        self.keys.clear()
 
 
 def shared_clock(node, prefix=''):
@@ -175,11 +287,18 @@ def shared_clock(node, prefix=''):
 class InputGuard:
     """Count what a node refuses, by kind, and log each kind at most every few seconds."""
 
-    def __init__(self, node, log_period_s=5.0):
+    def __init__(self, node, log_period_s=5.0, diagnostics=False):
         self.node = node
         self.counts = {}
         self._last_log = {}
         self._period = log_period_s
+        self.fault = ''
+        self.diag_pub = None
+        if diagnostics:
+            # Each logged refusal also goes on `diagnostics` (WARN, every count so far),
+            # a fault (fail()) as ERROR: what a monitor of the graph sees, not a log.
+            from diagnostic_msgs.msg import DiagnosticArray
+            self.diag_pub = node.create_publisher(DiagnosticArray, 'diagnostics', 10)
 
     def reject(self, kind, detail=''):
         self.counts[kind] = self.counts.get(kind, 0) + 1
@@ -190,24 +309,60 @@ class InputGuard:
             # A callable detail costs only when logged (e.g. a graph query).
             detail = detail() if callable(detail) else detail
             more = f': {detail}' if detail else ''
-            self.node.get_logger().warning(
-                f'refused input ({kind}, {self.counts[kind]} so far){more}')
+            line = f'refused input ({kind}, {self.counts[kind]} so far){more}'
+            self.node.get_logger().warning(line)
+            self.publish_diagnostics(line)
+
+    def fail(self, kind, message):
+        """Count kind and raise (or repeat, rate-limited) a fault on diagnostics (ERROR)."""
+        # Logged and published as reject() is (rate-limited), at ERROR while it lasts.
+        self.fault = message
+        self.reject(kind, message)
+
+    def clear_fault(self):
+        if self.fault:
+            self.fault = ''
+            self.publish_diagnostics('inputs accepted again')
+
+    def publish_diagnostics(self, message):
+        if self.diag_pub is None:
+            return
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        arr = DiagnosticArray()
+        ns_to_stamp(arr.header.stamp, self.node.get_clock().now().nanoseconds)
+        st = DiagnosticStatus()
+        st.level = DiagnosticStatus.ERROR if self.fault else DiagnosticStatus.WARN
+        st.name = self.node.get_fully_qualified_name()
+        st.message = self.fault or message
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(self.counts.items())]
+        arr.status = [st]
+        self.diag_pub.publish(arr)
 
     def count(self, kind):
         """Count an input dropped as expected (not a fault): no log line."""
         self.counts[kind] = self.counts.get(kind, 0) + 1
 
-    def stamp(self, t_ns, last_ns):
-        """Return True when t_ns may follow last_ns; count and refuse otherwise."""
+    def stamp(self, t_ns, last_ns, bound=None, src_ns=None):
+        """Return True when t_ns may follow last_ns; count and refuse otherwise.
+
+        With a StampBound, a stamp ahead of the plant's time as the node knows it is
+        refused (``src_ns``: when the message was published, real time); without one, a
+        stamp more than MAX_FUTURE_NS ahead of the node's clock.
+        """
         if last_ns is not None and t_ns <= last_ns:
             self.reject('stamp_not_after_last')
             return False
         # Before the first /clock a simulated clock reads 0, which is also where a run
         # starts: the bound holds from the first message on.
-        now = self.node.get_clock().now().nanoseconds
-        if t_ns > now + MAX_FUTURE_NS:
-            self.reject('stamp_in_future', lambda: f'{t_ns * 1e-9:.6f} s vs clock '
-                        f'{now * 1e-9:.6f} s' + shared_clock(self.node, '; '))
+        if bound is not None:
+            ahead = bound.excess(t_ns, src_ns)
+        else:
+            ahead = t_ns - (self.node.get_clock().now().nanoseconds + MAX_FUTURE_NS)
+        if ahead > 0:
+            now = self.node.get_clock().now().nanoseconds
+            self.reject('stamp_in_future', lambda: f'{t_ns * 1e-9:.6f} s, {ahead * 1e-6:.3f} '
+                        f'ms beyond the plant time known (clock {now * 1e-9:.6f} s)'
+                        + shared_clock(self.node, '; '))
             return False
         return True
 

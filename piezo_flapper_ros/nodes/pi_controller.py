@@ -14,7 +14,8 @@ from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      lockstep_subscription, MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param,
-                     ParameterSet, REALTIME_RATE_HZ, run_node, stamp_to_ns)
+                     ParameterSet, REALTIME_RATE_HZ, run_node, STAMP_LEAD_S, StampBound,
+                     StampBuffer, stamp_to_ns)
 from ..core import thesis
 from ..core.loop import LoopController, MODES, StampedLoop
 from ..core.pi import ANTIWINDUP, PIGains
@@ -59,7 +60,21 @@ SPECS = [
           'and in simulated time when the stack holds more than 1 mV (a fresh simulated '
           'run starts as core.loop.simulate does)', '', 'docs/faults.md',
           choices=('auto', 'always', 'never'), read_only=True),
+    Param('max_stamp_lead_s', STAMP_LEAD_S, 'A measurement, reference or feedforward stamped '
+          "more than this ahead of the plant's time as this node knows it is refused "
+          "(lockstep: the plant's /clock; real time: the lead of the plant's stamps over "
+          'their publication); must exceed the /clock period and the reference lookahead',
+          's', 'docs/faults.md, "Stamps ahead of the plant"', min=1e-4, max=1.0,
+          read_only=True),
+    Param('pending_steps', 1024, 'Most steps held waiting for their reference or '
+          'feedforward; beyond it the oldest is dropped (counted pending_dropped)', '',
+          'docs/faults.md, "Stamps ahead of the plant"', min=16, max=100000, read_only=True),
 ]
+
+# What the stack can do (reference_generator.REACH): a reference beyond it is refused as a
+# fault, whoever published it; the loop would only wind up at the limit.
+REACH_M = thesis.APA_FREE_STROKE_M
+REACH_V = (thesis.AMP_OUTPUT_MIN_V, thesis.AMP_OUTPUT_MAX_V)
 
 # Gains for the real-time loop at 1 kHz (the 10 kHz defaults are unstable there). Chosen
 # on the linearised loop of core.tuning at 1 kHz with one extra period of delay, i.e. a
@@ -93,18 +108,25 @@ class PIControllerNode(Node):
             # controller always joins what the stack holds.
             rule = 'held' if self.sim_time else 'always'
         self.stepper = StampedLoop(self.loop, 1.0 / rate, rule, self.params['join_ramp_s'])
-        self.meas = {}      # stamp ns -> feedback (m)
-        self.refs = {}      # stamp ns -> (displacement m, voltage V)
-        self.ffs = {}       # stamp ns -> feedforward V
+        # Bounded, sorted by stamp: a flood of stamps that never pair (forged, or a peer
+        # gone) costs O(log n) a message and at most pending_steps entries each.
+        size = self.params['pending_steps']
+        self.meas = StampBuffer(size)      # stamp ns -> feedback (m)
+        self.refs = StampBuffer(size)      # stamp ns -> (displacement m, voltage V)
+        self.ffs = StampBuffer(size)       # stamp ns -> feedforward V
+        self.v_meas = StampBuffer(size)    # stamp ns -> the stack's voltage (V), joining
         self.last_drive = None
-        self.v_meas = {}    # stamp ns -> the stack's voltage (V), while joining
-        self.guard = InputGuard(self)
+        self.bound = StampBound(self, self.sim_time, self.params['max_stamp_lead_s'])
+        self.guard = InputGuard(self, diagnostics=True)
         self.pub = lockstep_publisher(self, JointState, 'drive')
-        # Real time: with the message info, for the time each sample was published.
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement
-                              if self.sim_time else self._on_measurement_info)
-        lockstep_subscription(self, JointState, 'reference', self._on_reference)
-        lockstep_subscription(self, JointState, 'feedforward', self._on_feedforward)
+        # Real time: with the message info, for the time each message was published.
+        info = not self.sim_time
+        lockstep_subscription(self, JointState, 'measurement', self._on_measurement_info
+                              if info else self._on_measurement)
+        lockstep_subscription(self, JointState, 'reference', self._on_reference_info
+                              if info else self._on_reference)
+        lockstep_subscription(self, JointState, 'feedforward', self._on_feedforward_info
+                              if info else self._on_feedforward)
 
     def _validate(self, merged):
         if 0.0 < merged['control_rate_hz'] < 10.0:
@@ -116,9 +138,18 @@ class PIControllerNode(Node):
         self.stepper.ramp_s = self.params['join_ramp_s']
         if 'mode' in changed:
             self.loop.set_mode(changed['mode'])
+            # Steps waiting for a feedforward may be complete without it now.
+            for t_ns in list(self.meas.keys):
+                self._try_step(t_ns)
 
     def _on_measurement_info(self, msg, info):
         self._on_measurement(msg, info.get('source_timestamp') or None)
+
+    def _on_reference_info(self, msg, info):
+        self._on_reference(msg, info.get('source_timestamp') or None)
+
+    def _on_feedforward_info(self, msg, info):
+        self._on_feedforward(msg, info.get('source_timestamp') or None)
 
     # A malformed message is refused whole and does not use up its stamp: the real
     # message for that step still counts when it comes.
@@ -144,17 +175,37 @@ class PIControllerNode(Node):
                 return
         fb = self.guard.value(entry(msg, self.params['feedback'], 'position'),
                               MAX_DISPLACEMENT_M, 'feedback')
-        if math.isfinite(fb) and self.guard.stamp(t_ns, self.stepper.last_ns):
-            self.meas[t_ns] = fb
+        if math.isfinite(fb) and self._stamp_ok(t_ns, published_ns):
+            self.bound.observe(t_ns, published_ns)
+            self._hold(self.meas, t_ns, fb)
             if self.stepper.needs_stack_voltage:
                 # The voltage the stack holds: a controller joining a running plant
                 # (restarted after a crash) starts from it, and follows it while it ramps.
                 v = entry(msg, self.params['feedback'], 'effort')
-                self.v_meas[t_ns] = (v if math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V
-                                     else math.nan)
-            self._try_step()
+                self.v_meas.put(t_ns, v if math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V
+                                else math.nan)
+            self._try_step(t_ns)
 
-    def _on_reference(self, msg):
+    def _stamp_ok(self, t_ns, published_ns):
+        return self.guard.stamp(t_ns, self.stepper.last_ns, self.bound, published_ns)
+
+    def _hold(self, buffer, t_ns, value):
+        if buffer.put(t_ns, value):
+            self.guard.reject('pending_dropped', f'more than {buffer.size} steps waiting')
+
+    def _reference_reach(self, disp, volt):
+        """Refuse, as a fault on diagnostics, a reference the stack cannot follow."""
+        if math.isfinite(disp) and abs(disp) > REACH_M:
+            what = f'{disp:g} m beyond the free stroke +-{REACH_M:g} m (Table 6)'
+        elif math.isfinite(volt) and not REACH_V[0] <= volt <= REACH_V[1]:
+            what = (f'{volt:g} V outside the amplifier range [{REACH_V[0]:g}, '
+                    f'{REACH_V[1]:g}] V (Section 3.6)')
+        else:
+            return True
+        self.guard.fail('reference_beyond_reach', f'reference refused: {what}')
+        return False
+
+    def _on_reference(self, msg, published_ns=None):
         t_ns = stamp_to_ns(msg.header.stamp)
         disp = entry(msg, 'reference', 'position')
         volt = entry(msg, 'reference', 'effort')
@@ -165,11 +216,13 @@ class PIControllerNode(Node):
             ok = math.isfinite(self.guard.value(disp, MAX_DISPLACEMENT_M, 'reference'))
         else:
             ok = math.isfinite(self.guard.value(volt, MAX_VOLTAGE_V, 'reference'))
-        if ok and self.guard.stamp(t_ns, self.stepper.last_ns):
-            self.refs[t_ns] = (disp, volt)
-            self._try_step()
+        # Also beyond what the stack can do, whoever published it: a fault on diagnostics.
+        ok = self._reference_reach(disp, volt) and ok
+        if ok and self._stamp_ok(t_ns, published_ns):
+            self._hold(self.refs, t_ns, (disp, volt))
+            self._try_step(t_ns)
 
-    def _on_feedforward(self, msg):
+    def _on_feedforward(self, msg, published_ns=None):
         t_ns = stamp_to_ns(msg.header.stamp)
         last = self.stepper.last_ns
         if self.loop.mode not in FEEDFORWARD_MODES and last is not None and t_ns <= last:
@@ -178,42 +231,42 @@ class PIControllerNode(Node):
             self.guard.count('feedforward_unused')
             return
         v = self.guard.value(entry(msg, 'feedforward', 'effort'), MAX_VOLTAGE_V, 'feedforward')
-        if math.isfinite(v) and self.guard.stamp(t_ns, self.stepper.last_ns):
-            self.ffs[t_ns] = v
-            self._try_step()
+        if math.isfinite(v) and self._stamp_ok(t_ns, published_ns):
+            self._hold(self.ffs, t_ns, v)
+            self._try_step(t_ns)
 
-    def _try_step(self):
+    def _try_step(self, t_ns):
+        # Only the stamp that just got a part can have become complete: every other held
+        # step is still waiting (a complete one is stepped when it completes).
         need_ff = self.loop.mode in FEEDFORWARD_MODES
-        for t_ns in sorted(self.meas):
-            if t_ns not in self.meas:
-                continue    # dropped below as older than a step just taken
-            if t_ns not in self.refs or (need_ff and t_ns not in self.ffs):
-                # Incomplete: wait for it, but not in front of a newer complete step (its
-                # reference was lost in a link cut; blocking on it would stall for good).
-                continue
-            disp, volt = self.refs[t_ns]
-            rejoins = self.stepper.rejoins
-            try:
-                u = self.stepper.step(t_ns, self.meas[t_ns], self.v_meas.get(t_ns, math.nan),
-                                      ref_displacement=disp, ref_voltage=volt,
-                                      feedforward=self.ffs.get(t_ns, math.nan))
-            except ValueError as e:
-                # Hold the last drive rather than stall the plant or pass a bad value on.
-                self.guard.reject('step_held', str(e))
-                u = self.loop.drive
-            if rejoins == 0 and self.stepper.rejoins:
-                v_now, drive = self.stepper.rejoined_from
-                self.get_logger().info(
-                    f'the stack holds {v_now:.3f} V, not our last drive {drive:.3f} V: '
-                    'joining again until it follows')
-            skipped = sum(1 for k in self.meas if k < t_ns)
-            if skipped:
-                self.guard.reject('incomplete_step_skipped', f'{skipped} before t = {t_ns}')
-            for d in (self.meas, self.refs, self.ffs, self.v_meas):
-                for k in [k for k in d if k <= t_ns]:
-                    del d[k]
-            self.last_drive = joint_state(t_ns, ('drive',), effort=(u,))
-            self.pub.publish(self.last_drive)
+        if t_ns not in self.meas or t_ns not in self.refs or (need_ff and t_ns not in self.ffs):
+            # Incomplete: wait for it, but not in front of a newer complete step (its
+            # reference was lost in a link cut; blocking on it would stall for good).
+            return
+        disp, volt = self.refs.get(t_ns)
+        rejoins = self.stepper.rejoins
+        try:
+            u = self.stepper.step(t_ns, self.meas.get(t_ns), self.v_meas.get(t_ns, math.nan),
+                                  ref_displacement=disp, ref_voltage=volt,
+                                  feedforward=self.ffs.get(t_ns, math.nan))
+        except ValueError as e:
+            # Hold the last drive rather than stall the plant or pass a bad value on.
+            self.guard.reject('step_held', str(e))
+            u = self.loop.drive
+        if rejoins == 0 and self.stepper.rejoins:
+            v_now, drive = self.stepper.rejoined_from
+            self.get_logger().info(
+                f'the stack holds {v_now:.3f} V, not our last drive {drive:.3f} V: '
+                'joining again until it follows')
+        skipped = self.meas.count_before(t_ns)
+        if skipped:
+            self.guard.reject('incomplete_step_skipped', f'{skipped} before t = {t_ns}')
+        if self.guard.fault and math.isfinite(u):
+            self.guard.clear_fault()
+        for d in (self.meas, self.refs, self.ffs, self.v_meas):
+            d.drop_through(t_ns)
+        self.last_drive = joint_state(t_ns, ('drive',), effort=(u,))
+        self.pub.publish(self.last_drive)
 
 
 def main(args=None):

@@ -21,7 +21,8 @@ from sensor_msgs.msg import JointState
 
 from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      lockstep_subscription, MAX_DISPLACEMENT_M, Param, ParameterSet,
-                     REALTIME_RATE_HZ, run_node, run_origin_ns, stamp_to_ns)
+                     REALTIME_RATE_HZ, run_node, run_origin_ns, STAMP_LEAD_S, StampBound,
+                     stamp_to_ns)
 from ..core import thesis
 from ..core.signals import make_reference
 
@@ -66,6 +67,10 @@ SPECS = [
           'start waits; in real time the commands would be late instead; 0: no wait)', '',
           'DDS matches each publisher-subscriber pair on its own: a subscriber the graph '
           'shows may not be matched to this publisher yet', min=0, max=100),
+    Param('max_stamp_lead_s', STAMP_LEAD_S, "A measurement stamped more than this ahead of "
+          "the plant's time as this node knows it is refused (pi_controller's parameter)",
+          's', 'docs/faults.md, "Stamps ahead of the plant"', min=1e-4, max=1.0,
+          read_only=True),
 ]
 
 
@@ -137,9 +142,12 @@ class ReferenceGenerator(Node):
         self.last_meas_ns = None
         self.sent = {}          # stamp ns -> message, the last two, for re-sending
         self.waiting_logged = False
-        self.guard = InputGuard(self)
+        sim = self.get_parameter('use_sim_time').value
+        self.bound = StampBound(self, sim, self.params['max_stamp_lead_s'])
+        self.guard = InputGuard(self, diagnostics=True)
         self.pub = lockstep_publisher(self, JointState, 'reference')
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
+        lockstep_subscription(self, JointState, 'measurement', self._on_measurement if sim
+                              else self._on_measurement_info)
 
     def _validate(self, merged):
         if 0.0 < merged['control_rate_hz'] < 10.0:
@@ -153,28 +161,34 @@ class ReferenceGenerator(Node):
     def _apply(self, changed):
         self.reference = reference_from(self.params.values)
 
-    def _publish(self, t_ns):
+    def _message(self, t_ns):
         t = (t_ns - self.t0_ns) * 1e-9 - self.params['start_s']
         value = float(self.reference.value(max(t, 0.0)))
         if self.reference.unit == 'm':
-            msg = joint_state(t_ns, ('reference',), position=(value,))
-        else:
-            msg = joint_state(t_ns, ('reference',), effort=(value,))
+            return joint_state(t_ns, ('reference',), position=(value,))
+        return joint_state(t_ns, ('reference',), effort=(value,))
+
+    def _publish(self, t_ns):
+        msg = self._message(t_ns)
         self.pub.publish(msg)
         self.last_sent_ns = t_ns
         self.sent[t_ns] = msg
         for k in [k for k in self.sent if k < t_ns - self.lookahead_ns]:
             del self.sent[k]
 
-    def _on_measurement(self, msg):
+    def _on_measurement_info(self, msg, info):
+        self._on_measurement(msg, info.get('source_timestamp') or None)
+
+    def _on_measurement(self, msg, published_ns=None):
         t_ns = stamp_to_ns(msg.header.stamp)
         # Only a well-formed plant sample may pace the reference.
         for name in ('strain_gauge', 'laser'):
             if not math.isfinite(self.guard.value(entry(msg, name, 'position'),
                                                   MAX_DISPLACEMENT_M, 'measurement')):
                 return
-        if not self.guard.stamp(t_ns, None):
+        if not self.guard.stamp(t_ns, None, self.bound, published_ns):
             return
+        self.bound.observe(t_ns, published_ns)
         if self.last_sent_ns is None:
             matched, wanted = self.pub.get_subscription_count(), self.params['min_subscribers']
             if matched < wanted:
@@ -191,9 +205,11 @@ class ReferenceGenerator(Node):
         if self.last_meas_ns is not None and t_ns <= self.last_meas_ns:
             # The plant re-sent a stalled step (e.g. a subscriber that matched late):
             # send what it needs again; the controller pairs by stamp, so this is harmless.
-            for k in sorted(self.sent):
-                if k >= t_ns:
-                    self.pub.publish(self.sent[k])
+            # Or a sample after a forged one stamped ahead (within max_stamp_lead_s): the
+            # waveform is a function of the stamp, so its steps are sent as if in order.
+            for ahead in range(t_ns, t_ns + self.lookahead_ns + 1, self.step_ns):
+                msg = self.sent.get(ahead)
+                self.pub.publish(msg if msg is not None else self._message(ahead))
             return
         self.last_meas_ns = t_ns
         for ahead in range(t_ns, t_ns + self.lookahead_ns + 1, self.step_ns):
