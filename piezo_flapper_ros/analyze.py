@@ -216,6 +216,7 @@ def main(argv=None):
     """Console entry point; returns the exit code (0 ok, 2 bad bag, 1 unexpected)."""
     from .bag.analysis import AnalysisError
     from .bag.reader import BagError
+    from .inputs import check_namespace, InputError
     argv = list(sys.argv[1:] if argv is None else argv)
     if '--ros-args' in argv:   # ros2 run may pass ROS arguments; they mean nothing here
         argv = argv[:argv.index('--ros-args')]
@@ -225,8 +226,9 @@ def main(argv=None):
                                                'start_s', 'close_last_cycle')}
     out = args.out or (str(Path(args.bag).resolve()).rstrip('/') + '_report')
     try:
+        check_namespace(args.namespace, '--namespace')
         report = analyze_bag(args.bag, out, overrides, plots=not args.no_plots)
-    except (BagError, AnalysisError) as e:
+    except (BagError, AnalysisError, InputError) as e:
         print(f'analyze: {e}', file=sys.stderr)
         return 2
     except Exception as e:   # noqa: BLE001 - a bug, but still no traceback for the user

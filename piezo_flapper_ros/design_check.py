@@ -47,15 +47,13 @@ def strip_ros_args(argv):
 
 def load_parameters(path):
     """Read a design from a YAML file; raises design.ParameterError with a one-line reason."""
+    from .inputs import InputError, load_yaml
     try:
-        with open(path) as f:
-            data = yaml.load(f, Loader=_Loader)
-    except OSError as e:
-        raise design.ParameterError(None, f'cannot read: {e.strerror}')
-    except yaml.YAMLError as e:
-        mark = getattr(e, 'problem_mark', None)
-        where = f' at line {mark.line + 1}' if mark is not None else ''
-        raise design.ParameterError(None, f'not valid YAML{where}')
+        data = load_yaml(path, 'design file', loader=_Loader)
+    except InputError as e:
+        # main() puts the path in front: the reason alone here.
+        reason = str(e)[len(f'design file {path}'):].lstrip(':').strip()
+        raise design.ParameterError(None, reason) from None
     return design.DesignParameters.from_mapping(data)
 
 

@@ -304,6 +304,11 @@ def scenario_file(arg):
     except FileNotFoundError as e:
         raise scn.ScenarioError(str(e)) from None
     name = arg[:-5] if arg.endswith('.yaml') else arg
+    from .inputs import check_name, InputError
+    try:
+        check_name(name, 'scenario name')
+    except InputError as e:
+        raise scn.ScenarioError(f'{arg}: no such file, and {e}') from None
     path = os.path.join(folder, name + '.yaml')
     if not os.path.isfile(path):
         raise scn.ScenarioError(f'{arg}: no such file, nor a scenario of that name in {folder}')

@@ -52,6 +52,11 @@ def _topic(bag, name, namespace):
     if len(found) > 1:
         raise IdentifyError(f'{bag.path}: several {name} topics ({", ".join(found)}); '
                             'choose one with --namespace')
+    msgtype = bag.topics[found[0]][0]
+    if msgtype != 'sensor_msgs/msg/JointState':
+        # Of another type its messages cannot be read as samples (issue 22: a traceback).
+        raise IdentifyError(f'{bag.path}: {found[0]} is {msgtype}, expected '
+                            'sensor_msgs/msg/JointState')
     return found[0]
 
 
@@ -178,8 +183,11 @@ def write_parameter_file(path, data, comment=''):
 
 def read_parameter_file(path):
     """Return {node name: {parameter: value}} of a parameter file (namespaces dropped)."""
-    import yaml
-    data = yaml.safe_load(Path(path).read_text()) or {}
+    from .inputs import InputError, load_yaml
+    try:
+        data = load_yaml(path, 'parameter file')
+    except InputError as e:
+        raise IdentifyError(str(e)) from None
     if not isinstance(data, dict):
         raise IdentifyError(f'{path}: not a ROS 2 parameter file (top level is not a map)')
     out = {}
@@ -342,8 +350,11 @@ def main(argv=None):
                     help='namespace of the nodes the file is for (default: --namespace; '
                          '"/**" for any, read by --params-file but not by ros2 param load)')
     ap.add_argument('--report', default=None, help='also write the report as JSON here')
+    from .inputs import check_namespace
     args = ap.parse_args(argv)
     try:
+        check_namespace(args.namespace, '--namespace')
+        check_namespace(args.target, '--target')
         hyst, dyn_runs = [], []
         for path in args.bags:
             run = load_run(path, args.sensor, args.sensor_rate, args.namespace)

@@ -34,7 +34,6 @@ names the file, the key and what was expected.
 from dataclasses import dataclass, field, replace
 import os
 
-import yaml
 
 from .core.bouc_wen import NAMED_SETS
 
@@ -146,14 +145,12 @@ def _check_node_params(where, node, values, specs):
 
 def load(path):
     """Read and validate a scenario file; raise ScenarioError with a one-line reason."""
+    from .inputs import check_name, InputError, load_yaml
     where = os.path.basename(path)
     try:
-        with open(path) as f:
-            data = yaml.safe_load(f)
-    except OSError as e:
-        raise ScenarioError(f'{path}: cannot read: {e.strerror}') from None
-    except yaml.YAMLError as e:
-        raise ScenarioError(f'{where}: not valid YAML: {str(e).splitlines()[0]}') from None
+        data = load_yaml(path, 'scenario')
+    except InputError as e:
+        raise ScenarioError(str(e)) from None
     if not isinstance(data, dict):
         raise ScenarioError(f'{where}: expected a mapping of scenario keys')
     for key in data:
@@ -168,6 +165,11 @@ def load(path):
         if not _type_ok(data[key], kind):
             raise ScenarioError(f'{where}: {key}: expected {kind.__name__}, '
                                 f'got {data[key]!r}')
+    try:
+        # The run's folder is <out>/<name>: no separator, no '..', nothing hidden.
+        check_name(data['name'], 'name')
+    except InputError as e:
+        raise ScenarioError(f'{where}: {e}') from None
     specs = _node_specs()
     for node, values in data['nodes'].items():
         if node not in NODE_NAMES:

@@ -127,8 +127,10 @@ def main(argv=None):
     ap.add_argument('--target', default='',
                     help='namespace of the pi_controller the file is for ("/**": any)')
     ap.add_argument('--report', default=None, help='also write the report as JSON here')
+    from .inputs import check_namespace
     args = ap.parse_args(argv)
     try:
+        check_namespace(args.target, '--target')
         plant = load_model(args.model)
         test = tuning.StepTest(args.step, args.t_step, args.duration)
         if not (0.0 <= test.t_step < test.duration and test.amplitude != 0.0):

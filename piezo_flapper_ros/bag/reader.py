@@ -205,16 +205,29 @@ def _open_any(paths, replace_storage=None):
 
 def open_bag(path):
     """Open the bag at ``path`` (directory, or its .mcap/.db3 file); see the module doc."""
+    from ..inputs import check_file, InputError, read_text
     path = Path(path)
     if not path.exists():
         raise BagError(f'{path}: no such file or directory')
+    try:
+        # A FIFO or a device in place of a bag file would hang or never end the read.
+        if path.is_dir():
+            for p in path.iterdir():
+                if p.name == 'metadata.yaml' or p.suffix in ('.mcap', '.db3'):
+                    check_file(p, 'bag file', max_bytes=None)
+        else:
+            check_file(path, 'bag file', max_bytes=None)
+    except InputError as e:
+        raise BagError(str(e)) from None
     meta = path / 'metadata.yaml' if path.is_dir() else None
     if meta is not None and meta.exists():
         try:
-            info = yaml.safe_load(meta.read_text()) or {}
+            info = yaml.safe_load(read_text(meta, 'bag metadata')) or {}
             info = info.get('rosbag2_bagfile_information') or {}
             custom = info.get('custom_data') or {}
             storage = info.get('storage_identifier') or 'mcap'
+        except InputError as e:
+            raise BagError(str(e)) from None
         except (OSError, yaml.YAMLError, AttributeError) as e:
             raise BagError(f'{path}: unreadable metadata.yaml: {_one_line(e)}') from None
         return Bag(path, _open_any([path]), True, custom_data=custom, storage=storage)

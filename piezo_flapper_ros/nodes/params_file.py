@@ -22,7 +22,6 @@ doubles), else a string.
 import contextlib
 import difflib
 import math
-import os
 import re
 
 import yaml
@@ -113,13 +112,12 @@ def load(path):
     `ros__parameters`, a key without a value, a list of mixed types, a wildcard inside
     a name segment) and a file whose top level is not a mapping of node names.
     """
-    if not os.path.exists(path):
-        raise ParamsFileError(f'parameter file {path}: no such file')
+    from ..inputs import InputError, read_text
     try:
-        with open(path) as f:
-            text = f.read()
-    except (OSError, UnicodeDecodeError) as e:
-        raise ParamsFileError(f'parameter file {path}: cannot be read: {e}') from None
+        # Refuses a FIFO or device before opening it (it would block or never end).
+        text = read_text(path, 'parameter file')
+    except InputError as e:
+        raise ParamsFileError(str(e)) from None
     try:
         root = yaml.compose(text, Loader=_Loader)
     except yaml.YAMLError as e:
@@ -130,7 +128,8 @@ def load(path):
                               f'{problem}') from None
     sections = {}
     if root is None:
-        return sections
+        # rcl takes an empty file as no parameters; given on purpose, it is a mistake.
+        raise ParamsFileError(f'parameter file {path}: empty (no node sections)')
     if not isinstance(root, yaml.MappingNode):
         _fail(path, root, 'expected a mapping of node names to `ros__parameters`')
     _walk_names(path, root, [], sections)

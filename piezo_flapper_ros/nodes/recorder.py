@@ -60,7 +60,31 @@ def _validate(values):
         return f'run_info is not JSON: {e}'
     if not isinstance(info, dict):
         return 'run_info must be a JSON object'
+    # Names from a parameter file are checked before anything subscribes or asks a node:
+    # rclpy would raise from deep inside create_subscription (issue 22).
+    from rclpy.exceptions import NameValidationException
+    from rclpy.validate_topic_name import validate_topic_name
+    for kind, names, check in (('topics', values['topics'], validate_topic_name),
+                               ('snapshot_nodes', values['snapshot_nodes'], _check_node)):
+        for name in names:
+            if not name and kind == 'snapshot_nodes':
+                continue    # skipped, as the recorder does
+            try:
+                check(name)
+            except NameValidationException as e:
+                return f'{kind}: {name!r} is not a valid name: {" ".join(str(e).split())}'
+    if '\0' in values['output']:
+        return 'output: a path may not hold a NUL character'
     return ''
+
+
+def _check_node(name):
+    from rclpy.validate_namespace import validate_namespace
+    from rclpy.validate_node_name import validate_node_name
+    ns, _, base = name.rpartition('/')
+    if ns:
+        validate_namespace(ns)
+    validate_node_name(base)
 
 
 class RecorderNode(Node):
