@@ -5,7 +5,9 @@
 
 Writes report.json, report.md and PNG plots into DIR (default: <bag>_report next to the
 bag). A bag that cannot be analysed (missing topic, unknown type, truncated, not a bag)
-gives one line on stderr and exit code 2.
+gives one line on stderr and exit code 2. A killed recorder's bag is first closed in
+place, so plain rosbags and mcap readers open it too (--repair-only, --no-repair;
+docs/bags.md).
 """
 
 import argparse
@@ -18,17 +20,22 @@ import sys
 PLOTS = ('loops.png', 'time.png', 'step.png', 'bode.png')
 
 
-def analyze_bag(bag_path, out_dir=None, overrides=None, plots=True):
+def analyze_bag(bag_path, out_dir=None, overrides=None, plots=True, repair=False):
     """Analyse the bag at ``bag_path``; write the report files into ``out_dir`` if given.
 
     ``overrides``: Settings keys (kind, period_s, input_signal, output_signal,
-    sample_rate_hz, t_step_s, start_s, namespace, close_last_cycle). Returns the report dict.
-    Raises BagError / AnalysisError with a one-line message.
+    sample_rate_hz, t_step_s, start_s, namespace, close_last_cycle). ``repair``: first
+    close a killed recorder's bag in place (bag.reader.repair_in_place), as the command
+    does. Returns the report dict. Raises BagError / AnalysisError with a one-line message.
     """
     from .bag.analysis import analyze
-    from .bag.reader import open_bag
+    from .bag.reader import open_bag, repair_in_place
+    repaired = repair_in_place(bag_path) if repair else ''
     with open_bag(bag_path) as bag:
         report, data = analyze(bag, overrides)
+    if repaired:
+        # What was recorded is still a recording that did not end.
+        report['bag'].update(complete=False, note=repaired)
     if out_dir is not None:
         write_report(report, data, out_dir, plots)
     return report
@@ -209,6 +216,11 @@ def _parser():
     p.add_argument('--close-last-cycle', action='store_true', default=None,
                    help='also analyse the last cycle when no later sample closed it')
     p.add_argument('--no-plots', action='store_true', help='write no PNG files')
+    p.add_argument('--no-repair', action='store_true',
+                   help="leave a killed recorder's bag as it is (default: close it in place "
+                   'first, so plain rosbags and mcap readers open it; docs/bags.md)')
+    p.add_argument('--repair-only', action='store_true',
+                   help="close a killed recorder's bag in place, analyse nothing")
     return p
 
 
@@ -227,7 +239,16 @@ def main(argv=None):
     out = args.out or (str(Path(args.bag).resolve()).rstrip('/') + '_report')
     try:
         check_namespace(args.namespace, '--namespace')
-        report = analyze_bag(args.bag, out, overrides, plots=not args.no_plots)
+        if args.repair_only:
+            from .bag.reader import open_bag, repair_in_place
+            done = repair_in_place(args.bag)
+            if not done:
+                with open_bag(args.bag):
+                    pass    # refuses what is not a bag, as the analysis would
+            print(f'analyze: {args.bag}: ' + (done or 'closed already, nothing to repair'))
+            return 0
+        report = analyze_bag(args.bag, out, overrides, plots=not args.no_plots,
+                             repair=not args.no_repair)
     except (BagError, AnalysisError, InputError) as e:
         print(f'analyze: {e}', file=sys.stderr)
         return 2

@@ -421,3 +421,94 @@ def test_by_hand_recording_ends_with_the_reference(tmp_path):
     spec = {row['name'].split(' ')[0]: row for row in report['spec']}
     assert spec['hysteresis_percent']['passed'], spec
     assert report['online_analysis']['agrees'] is True
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_recorder_killed_mid_run_leaves_a_bag_plain_readers_open(tmp_path, storage):
+    # Issue 22: a SIGKILL'd recorder's MCAP bag opened only with the project's reader.
+    # Now `analyze` (here --repair-only) closes it in place, and plain rosbags and mcap's
+    # indexed reader open it; the loss is at most what came in the last flush_period_s
+    # (0.5 s, the default), checked against the recorder's own ~/status.
+    import random
+    import time
+
+    from mcap.reader import SeekingReader
+    from rosbags.rosbag2 import Reader
+
+    out = tmp_path / 'bag'
+    pub = Publisher()
+    statuses = []       # (status stamp ns, received /measurement, flushed)
+
+    def on_status(msg):
+        values = {kv.key: int(kv.value) for kv in msg.status[0].values}
+        statuses.append((stamp_to_ns(msg.header.stamp), values.get('received /measurement', 0),
+                         values.get('flushed', 0)))
+
+    pub.node.create_subscription(DiagnosticArray, '/recorder/status', on_status, 100)
+    proc = start_recorder(out, f'storage:={storage}', 'status_period_s:=0.05')
+    sent = 0
+    try:
+        assert pub.spin_until(lambda: pub.pub.get_subscription_count() >= 1 and pub.status,
+                              60.0), proc.poll()
+        # Publish at about 1 kHz until the recorder has seen 2 s worth, then a random
+        # moment more, and kill it in the middle of the stream.
+        extra = random.uniform(0.0, 0.5)
+        until = None
+        while True:
+            m = JointState()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(sent * 1_000_000, 10**9)
+            m.name = ['strain_gauge', 'laser']
+            m.position = [float(sent), -float(sent)]
+            m.effort = [1.0, 1.0]
+            pub.pub.publish(m)
+            sent += 1
+            pub.executor.spin_once(timeout_sec=0.001)
+            if until is None and pub.status.get('received /measurement', 0) >= 2000:
+                until = time.monotonic() + extra
+            if until is not None and time.monotonic() >= until:
+                break
+            assert sent < 10**6 and proc.poll() is None
+        kill_ns = time.time_ns()
+        proc.kill()
+        proc.wait(30.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10.0)
+        pub.close()
+    assert proc.returncode == -signal.SIGKILL
+    with pytest.raises(Exception):
+        Reader(out).open()      # no metadata.yaml: what plain rosbags refused
+    p = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.analyze', str(out),
+                        '--repair-only'], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=ROOT), check=False)
+    assert p.returncode == 0 and p.stderr == '', p.stderr
+    assert p.stdout.count('\n') == 1 and 'repaired in place' in p.stdout, p.stdout
+    with Reader(out) as r:
+        conns = [c for c in r.connections if c.topic == '/measurement']
+        stamps = [decode_joint_state(raw)[0] for _, _, raw in r.messages(connections=conns)]
+        total = sum(1 for _ in r.messages())
+    # What is in the bag is what was published, in order, from the first message on.
+    assert stamps == [i * 1_000_000 for i in range(len(stamps))]
+    if storage == 'mcap':
+        with open(out / 'bag.mcap', 'rb') as f:
+            reader = make_reader(f)
+            assert isinstance(reader, SeekingReader)
+            summary = reader.get_summary()
+            assert summary is not None and summary.chunk_indexes
+            assert summary.statistics.message_count == total
+            assert sum(1 for _ in reader.iter_messages(topics=['/measurement'])) == len(stamps)
+    # Everything the recorder had received 1 s before the kill is in the bag (it flushes
+    # every 0.5 s), and everything it said it had flushed (less /run_info).
+    before = [s for s in statuses if s[0] <= kill_ns - 1_000_000_000]
+    assert before, statuses[:3]
+    assert len(stamps) >= before[-1][1], (len(stamps), before[-1])
+    assert len(stamps) >= statuses[-1][2] - 1, (len(stamps), statuses[-1])
+    # The lost stretch: from the last status that had no more than the bag to the kill.
+    held = max(s[0] for s in statuses if s[1] <= len(stamps))
+    print(f'{storage}: sent {sent}, received {statuses[-1][1]} at the last status, '
+          f'{len(stamps)} in the bag; lost at most the last {(kill_ns - held) * 1e-9:.3f} s '
+          f'(kill {extra:.3f} s after 2000 received)')
+    # A second repair finds nothing to do.
+    from piezo_flapper_ros.bag.reader import repair_in_place
+    assert repair_in_place(out) == ''

@@ -293,6 +293,53 @@ def repair_bag(src, dst):
     return n
 
 
+def repair_in_place(path):
+    """Close a killed recorder's bag where it lies, so plain readers open it.
+
+    A bag directory without metadata.yaml (the recorder was killed: no metadata, and for
+    MCAP no summary or footer) is copied with repair_bag into a temporary sibling, whose
+    storage file then replaces the original one (os.replace, atomic) and whose
+    metadata.yaml is put in last: at every moment the directory holds either the
+    original file or the closed copy, each readable here. Returns '' when the bag needs
+    nothing, else what was done (one line). Raises BagError as open_bag does.
+    """
+    import os
+    import shutil
+    import tempfile
+    path = Path(path)
+    if not path.is_dir() or (path / 'metadata.yaml').exists():
+        return ''
+    storage = _storage_file(path)
+    with open_bag(path) as bag:
+        note = bag.note
+    tmp = Path(tempfile.mkdtemp(prefix=f'.{path.name}.repair-', dir=path.parent))
+    try:
+        dst = tmp / storage.stem
+        n = repair_bag(path, dst)
+        made = _storage_file(dst)
+        for p in (made, dst / 'metadata.yaml'):
+            with open(p, 'rb') as f:
+                os.fsync(f.fileno())
+        # A journal left beside the old sqlite3 file would be replayed into the new one.
+        for extra in ('-journal', '-wal', '-shm'):
+            stale = Path(str(storage) + extra)
+            if stale.exists():
+                stale.unlink()
+        if made.name != storage.name:
+            raise BagError(f'{path}: repair wrote {made.name}, not {storage.name}')
+        # The copy's metadata.yaml names <stem><suffix>, the original file's name.
+        os.replace(made, storage)
+        os.replace(dst / 'metadata.yaml', path / 'metadata.yaml')
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return f'{note}; repaired in place: {n} messages, {storage.name} closed, metadata.yaml written'
+
+
 # ---------------------------------------------------------------- JointState fast path
 
 _STAMP = struct.Struct('<iI').unpack_from
