@@ -84,6 +84,13 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1,
     # in real time a withheld reference would only turn into late commands.
     if lockstep:
         out['reference_generator'].setdefault('min_subscribers', 3 + reference_listeners)
+    # The bound on stamps ahead of the plant (docs/faults.md) must clear the reference
+    # lookahead and the plant's /clock period: at a slow rate 2 steps exceed its 10 ms.
+    from .nodes.common import STAMP_LEAD_S
+    ahead = (int(out['reference_generator'].get('lookahead_steps', 2)) + 2) / float(rate_hz)
+    ahead += float(out['plant_simulator'].get('clock_period_s', 1e-3))
+    for name in ('reference_generator', 'bouc_wen_compensator', 'pi_controller'):
+        out[name].setdefault('max_stamp_lead_s', min(1.0, max(STAMP_LEAD_S, ahead)))
     return out
 
 

@@ -71,6 +71,16 @@ def _bad_messages(now_ns):
               ('reference', joint_state(stamp, ('reference',), (1e-6,))),
               ('feedforward', joint_state(stamp, ('feedforward',), (1e-6,), (10.0,))),
               ('drive', joint_state(stamp, ('drive',), (), (1000.0,)))]
+    # Issue 22: a well-formed step 0.5 s ahead, inside the old 1 s bound (it was stepped
+    # and stalled the loop), and a flood of well-formed samples ahead that never pair.
+    ahead = now_ns + 500_000_000
+    m += [('measurement', joint_state(ahead, ('strain_gauge', 'laser'), (1e-6, 1e-6),
+                                      (0.0, 0.0))),
+          ('reference', joint_state(ahead, ('reference',), (1e-6,))),
+          ('feedforward', joint_state(ahead, ('feedforward',), (1e-6,), (10.0,)))]
+    m += [('measurement', joint_state(now_ns + 20_000_000 + k * 100_000,
+                                      ('strain_gauge', 'laser'), (1e-6, 1e-6), (0.0, 0.0)))
+          for k in range(200)]
     return m
 
 

@@ -175,10 +175,10 @@ class StampBound:
     message was published (the middleware's source timestamp, the publisher's own clock):
     the largest lead of the last ``window`` accepted samples, each taken in no faster than
     STAMP_DRIFT allows, plus ``lead_ns``. A forger can push that reference at 1 ms per
-    second at most, and a forgery more than ``lead_ns`` ahead is refused at once. Before
-    the first accepted stamp, and for a message without a publication time (handed over
-    in process), the node's clock + MAX_FUTURE_NS holds (a restarted node, a target that
-    drifted during a long run).
+    second at most, and a forgery more than ``lead_ns`` ahead is refused at once. In real
+    time before the first accepted stamp, and for a message without a publication time
+    (handed over in process), the node's clock + MAX_FUTURE_NS holds (a restarted node,
+    a target that drifted during a long run).
     """
 
     def __init__(self, node, sim_time, lead_s=STAMP_LEAD_S, window=64):
@@ -188,13 +188,19 @@ class StampBound:
         self.lead_ns = int(round(lead_s * 1e9))
         self.leads = collections.deque(maxlen=window)
         self.last_src = None
-        self.known = False
+        self.clock_max = 0
 
     def excess(self, t_ns, src_ns=None):
         """Return how far (ns) t_ns is beyond the bound: > 0 means refuse it."""
         now = self.node.get_clock().now().nanoseconds
         if self.sim_time:
-            return t_ns - (now + (self.lead_ns if self.known else MAX_FUTURE_NS))
+            # From the first message on: before the first /clock the clock reads 0, where
+            # a run starts, and the plant sends /clock with every re-sent step (a node
+            # that joins late). The latest time the clock showed, not the clock now: a
+            # second plant on the same /clock (a misconfiguration, named in the log)
+            # drags it back and forth, and must not make our own samples look early.
+            self.clock_max = max(self.clock_max, now)
+            return t_ns - (self.clock_max + self.lead_ns)
         if not src_ns or not self.leads:
             # No publication time (a message handed over in process): the clock's bound.
             return t_ns - (now + MAX_FUTURE_NS)
@@ -202,7 +208,6 @@ class StampBound:
 
     def observe(self, t_ns, src_ns=None):
         """Take an accepted stamp as the plant's time (real time: its lead, rate-limited)."""
-        self.known = True
         if self.sim_time or not src_ns:
             return
         src = src_ns
