@@ -205,16 +205,29 @@ def _open_any(paths, replace_storage=None):
 
 def open_bag(path):
     """Open the bag at ``path`` (directory, or its .mcap/.db3 file); see the module doc."""
+    from ..inputs import check_file, InputError, read_text
     path = Path(path)
     if not path.exists():
         raise BagError(f'{path}: no such file or directory')
+    try:
+        # A FIFO or a device in place of a bag file would hang or never end the read.
+        if path.is_dir():
+            for p in path.iterdir():
+                if p.name == 'metadata.yaml' or p.suffix in ('.mcap', '.db3'):
+                    check_file(p, 'bag file', max_bytes=None)
+        else:
+            check_file(path, 'bag file', max_bytes=None)
+    except InputError as e:
+        raise BagError(str(e)) from None
     meta = path / 'metadata.yaml' if path.is_dir() else None
     if meta is not None and meta.exists():
         try:
-            info = yaml.safe_load(meta.read_text()) or {}
+            info = yaml.safe_load(read_text(meta, 'bag metadata')) or {}
             info = info.get('rosbag2_bagfile_information') or {}
             custom = info.get('custom_data') or {}
             storage = info.get('storage_identifier') or 'mcap'
+        except InputError as e:
+            raise BagError(str(e)) from None
         except (OSError, yaml.YAMLError, AttributeError) as e:
             raise BagError(f'{path}: unreadable metadata.yaml: {_one_line(e)}') from None
         return Bag(path, _open_any([path]), True, custom_data=custom, storage=storage)
@@ -278,6 +291,53 @@ def repair_bag(src, dst):
         finally:
             writer.close()
     return n
+
+
+def repair_in_place(path):
+    """Close a killed recorder's bag where it lies, so plain readers open it.
+
+    A bag directory without metadata.yaml (the recorder was killed: no metadata, and for
+    MCAP no summary or footer) is copied with repair_bag into a temporary sibling, whose
+    storage file then replaces the original one (os.replace, atomic) and whose
+    metadata.yaml is put in last: at every moment the directory holds either the
+    original file or the closed copy, each readable here. Returns '' when the bag needs
+    nothing, else what was done (one line). Raises BagError as open_bag does.
+    """
+    import os
+    import shutil
+    import tempfile
+    path = Path(path)
+    if not path.is_dir() or (path / 'metadata.yaml').exists():
+        return ''
+    storage = _storage_file(path)
+    with open_bag(path) as bag:
+        note = bag.note
+    tmp = Path(tempfile.mkdtemp(prefix=f'.{path.name}.repair-', dir=path.parent))
+    try:
+        dst = tmp / storage.stem
+        n = repair_bag(path, dst)
+        made = _storage_file(dst)
+        for p in (made, dst / 'metadata.yaml'):
+            with open(p, 'rb') as f:
+                os.fsync(f.fileno())
+        # A journal left beside the old sqlite3 file would be replayed into the new one.
+        for extra in ('-journal', '-wal', '-shm'):
+            stale = Path(str(storage) + extra)
+            if stale.exists():
+                stale.unlink()
+        if made.name != storage.name:
+            raise BagError(f'{path}: repair wrote {made.name}, not {storage.name}')
+        # The copy's metadata.yaml names <stem><suffix>, the original file's name.
+        os.replace(made, storage)
+        os.replace(dst / 'metadata.yaml', path / 'metadata.yaml')
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return f'{note}; repaired in place: {n} messages, {storage.name} closed, metadata.yaml written'
 
 
 # ---------------------------------------------------------------- JointState fast path
