@@ -214,12 +214,16 @@ class Graph:
                 p.kill()
                 p.wait(5.0)
         if self._ctx is not None:
-            self._executor.shutdown(timeout_sec=timeout)
+            # A composed start that raised part way may have no executor or thread yet:
+            # stopping must not hide its error behind one of its own.
+            if self._executor is not None:
+                self._executor.shutdown(timeout_sec=timeout)
             rclpy.try_shutdown(context=self._ctx)
-            self._thread.join(timeout)
+            if self._thread is not None:
+                self._thread.join(timeout)
             for node in self.composed.values():
                 node.destroy_node()
-            self._ctx = None
+            self._ctx = self._executor = self._thread = None
         if getattr(self, '_tmp', None):
             self._tmp.cleanup()
             self._tmp = None

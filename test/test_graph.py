@@ -540,3 +540,18 @@ def test_analyzer_warns_of_cycles_over_a_limit_at_most_every_warn_period():
     # 25 cycles in well under 5 s of wall time: one line, the first cycle's.
     assert logs[5.0].lines == ['cycle 0: hysteresis 14.00 % > 3.00 %']
     assert logs[0.0].lines == []
+
+
+def test_stop_after_a_failed_composed_start_leaves_the_start_error_visible():
+    # The second node's constructor raises (a parameter outside its range): the context
+    # exists, the executor and thread do not. stop() used to raise AttributeError there.
+    params = graph_parameters(_params(1), RATE, 'lockstep', listeners=1)
+    params['pi_controller']['kp'] = -1.0
+    graph = Graph(params)
+    with pytest.raises(Exception) as err:
+        try:
+            graph.start()
+        finally:
+            graph.stop()
+    assert not isinstance(err.value, AttributeError), err.value
+    assert graph._ctx is None and graph._executor is None
