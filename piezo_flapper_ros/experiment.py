@@ -228,6 +228,8 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
         client.close()
     wall = time.monotonic() - t_wall
     report = analyze_bag(bag_path, run_dir)
+    if sc.analysis.get('gauge'):
+        report.update(gauge_figures(bag_path))
     report['scenario'] = run_name(sc, profile)
     report['reproduces'] = sc.reproduces
     report['thesis'] = sc.thesis
@@ -242,6 +244,22 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     with open(os.path.join(run_dir, 'report.json'), 'w') as f:
         json.dump(report, f, indent=2, sort_keys=True, default=_json_default)
     return report
+
+
+GAUGE_KEYS = {'hysteresis_percent': 'hysteresis_gauge_percent',
+              'hysteresis_thesis_percent': 'hysteresis_gauge_thesis_percent'}
+
+
+def gauge_figures(bag_path):
+    """Return the bag's hysteresis read on the strain gauge (the signal the loop closes on).
+
+    A scenario with `analysis: {gauge: true}` reports it beside the laser's figures: on the
+    mounted flapper the laser sees the play between gauge and nozzle (docs/model.md
+    section 9), which no compensator or loop on the gauge can reach (docs/campaign.md).
+    """
+    from .analyze import analyze_bag
+    g = analyze_bag(bag_path, None, {'output_signal': 'strain_gauge'}, plots=False)
+    return {new: g.get(old) for old, new in GAUGE_KEYS.items()}
 
 
 def _drain(client, recorder, collector):

@@ -18,14 +18,15 @@ A scenario is a YAML mapping (config/scenarios/*.yaml):
     bouc_wen_set: table12               # optional: a named set for the compensator
     profiles: [thesis, tuned]           # controller profiles to run (default [thesis])
     identifies: false                   # the campaign's identification run (issue 18)
-    analysis: {kind: cycles|step|chirp, ...}
+    analysis: {kind: cycles|step|chirp, gauge: false}   # gauge: also read the strain gauge
     checks:                             # pass/fail against the thesis and the specs
       - {metric: hysteresis_percent, max: 2.0, source: Table 16}   # profile: X limits it
 
 Profiles (issue 18, docs/campaign.md): `thesis` runs the thesis's PI (THESIS_GAINS, Section
 4.3, the unit reading in docs/campaign.md) and reads hysteresis the thesis's way (the check
 metric hysteresis_percent is evaluated on hysteresis_thesis_percent); `tuned` runs the
-scenario's own pi_controller gains, the project's tuning.
+project's tuning, TUNED_GAINS at the scenario's rate (`tune` on the identified model), where
+the scenario's pi_controller sets no gains of its own.
 
 Unknown keys, wrong types and missing fields raise ScenarioError with one line that
 names the file, the key and what was expected.
@@ -51,6 +52,19 @@ THESIS_GAINS = {'kp': 0.05 * 20.0 * 1e6, 'ki': 250.0 * 20.0 * 1e6}
 # Those gains ring below a few kHz in discrete time (ki x stroke gain x d / rate = 0.33 at
 # 5 kHz, 1.65 at 1 kHz): thesis-profile runs step at least this fast (docs/campaign.md).
 THESIS_MIN_RATE_HZ = 5000.0
+# The project's own tuning (issue 18): `tune` (core/tuning.py, Table 7's step spec, mode pi)
+# on the campaign's identified model, the bare-APA stack `identify` fits to
+# identification_bare_apa_1hz on the design assembly (docs/campaign.md section 0), one
+# set per control rate the tuned runs use. test_tuning.py re-runs it at 10 kHz.
+TUNED_GAINS = {
+    1000.0: {'kp': 2813552.411198329, 'ki': 3153266005.487162,
+             'tracking_time_constant': 0.00025},
+    2000.0: {'kp': 1906762.5603399915, 'ki': 4724639440.297931,
+             'tracking_time_constant': 0.0004035784284567021},
+    5000.0: {'kp': 798163.354495991, 'ki': 6573311587.461331,
+             'tracking_time_constant': 0.00012142484710727801},
+    10000.0: {'kp': 5149.260453998797, 'ki': 5110966247.12116,
+              'tracking_time_constant': 0.0001}}
 
 
 class ScenarioError(ValueError):
@@ -180,6 +194,11 @@ def load(path):
     if kind not in ANALYSIS_KINDS:
         raise ScenarioError(f'{where}: analysis.kind: expected one of '
                             f'{", ".join(ANALYSIS_KINDS)}, got {kind!r}')
+    if not isinstance(data['analysis'].get('gauge', False), bool):
+        raise ScenarioError(f'{where}: analysis.gauge: expected true or false, got '
+                            f'{data["analysis"]["gauge"]!r}')
+    if data['analysis'].get('gauge') and kind != 'cycles':
+        raise ScenarioError(f'{where}: analysis.gauge: needs analysis.kind cycles')
     for i, check in enumerate(data.get('checks', [])):
         if not isinstance(check, dict) or 'metric' not in check or \
                 not set(check) <= CHECK_KEYS or not ({'max', 'min'} & set(check)):
@@ -190,6 +209,10 @@ def load(path):
             len(set(profiles)) != len(profiles):
         raise ScenarioError(f'{where}: profiles: expected distinct names out of '
                             f'{", ".join(PROFILES)}, got {profiles!r}')
+    if 'tuned' in profiles and float(data['control_rate_hz']) not in TUNED_GAINS:
+        raise ScenarioError(f'{where}: profile tuned: no tuned gains for '
+                            f'{data["control_rate_hz"]} Hz (scenario.TUNED_GAINS has '
+                            f'{", ".join(f"{r:g}" for r in TUNED_GAINS)} Hz)')
     for i, check in enumerate(data.get('checks', [])):
         if 'profile' in check and check['profile'] not in profiles:
             raise ScenarioError(f'{where}: checks[{i}].profile: expected one of '
@@ -228,6 +251,9 @@ def node_parameters(scenario, profile=None, compensator=None):
     nodes = {n: dict(v) for n, v in scenario.nodes.items()}
     if profile == 'thesis':
         nodes.setdefault('pi_controller', {}).update(THESIS_GAINS)
+    elif profile == 'tuned':
+        for k, v in TUNED_GAINS[float(scenario.control_rate_hz)].items():
+            nodes.setdefault('pi_controller', {}).setdefault(k, v)
     if scenario.bouc_wen_set:
         # The compensator's model only: the plant is the one default plant (issue 18), and
         # a compensator holding the plant's own set would invert it exactly.

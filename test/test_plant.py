@@ -84,14 +84,16 @@ def test_assembly_terms_defaults_and_the_bare_apa():
     # bouc_wen_* is the bare APA, Table 12 (Section 3.4.5 fitted it there).
     assert (bw.A, bw.B, bw.C, bw.d) == pytest.approx((0.202306275e-6, 0.024332686,
                                                       0.002060996, 0.602451096e-6))
-    # Fitted to Fig. 60 (12.6 % open loop, 5.26 % with the bare-APA compensator).
+    # Fitted to Fig. 60 (12.6 % open loop, 5.26 % with the bare-APA compensator) and
+    # Table 16 at 10 Hz (7 % PI, 2 % PI + compensator): docs/model.md section 9.
     m = p.mounted_bouc_wen
-    assert m.A == pytest.approx(0.75 * bw.A, rel=1e-12)
-    assert m.B == pytest.approx(2.5 * bw.B, rel=1e-12)
+    assert m.A == pytest.approx(1.6 * bw.A, rel=1e-12)
+    assert m.B == pytest.approx(0.44 * bw.B, rel=1e-12)
     assert (m.C, m.d, m.n) == (bw.C, bw.d, bw.n)
-    # 2 x 0.1 um over the 15 um stroke = 1.33 %: Table 16's 0.05 Hz floor (1.0-1.3 %).
+    assert p.mount(bw) == m
+    # 2 x 0.08 um over the 15 um stroke = 1.07 %: Table 16's 0.05 Hz floor (1.0-1.3 %).
     assert 2 * p.flapper_hysteresis_m / thesis.CLOSED_LOOP_STROKE_M == pytest.approx(
-        0.0133, abs=1e-4)
+        0.0107, abs=1e-4)
     bare = replace(p, flapper_mounted=False)
     assert bare.mounted_bouc_wen == bw
     assert (bare.load_coupling, bare.load_lever) == (1.0, 1.0)

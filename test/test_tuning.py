@@ -246,3 +246,27 @@ def test_tuned_gains_set_live_make_the_recorded_step_meet_table7(tmp_path):
     # noise, ~7 nm at the position through a ~240 Hz loop).
     assert info['rise_time_s'] == pytest.approx(predicted['rise_time_s'], rel=0.05)
     assert info['settling_time_s'] == pytest.approx(predicted['settling_time_s'], rel=0.2)
+
+
+@pytest.mark.slow
+def test_campaign_tuned_profile_is_tune_on_the_identified_model():
+    # Issue 18: the campaign's `tuned` gains (scenario.TUNED_GAINS) are what `tune` gives
+    # on the identified model: the bare-APA stack fitted to identification_bare_apa_1hz
+    # (the campaign's first run; the graph reproduces this core run to the bit) on the
+    # design assembly (tune.load_model's neutral assembly terms). Re-run at 10 kHz.
+    from piezo_flapper_ros import scenario as scn
+    bare = replace(PlantParams(), flapper_mounted=False)
+    ref = make_reference('triangle', amplitude=75.0, offset=75.0, frequency_hz=1.0,
+                         cycles=3, unit='V')
+    rec = simulate(ref, 1000.0, 'open_loop', bare)
+    keep = ident.sensor_instants(rec.t, 1000.0)
+    run = ident.Run(rec.t[keep], rec.v_piezo[keep], rec.laser[keep], label='id',
+                    kind='triangle', frequency_hz=1.0)
+    fitted = ident.fit_bouc_wen([run], 1.0).params
+    # The fit recovers the bare APA's Table 12 set (Section 3.4.5) within 1 %.
+    assert fitted.A == pytest.approx(PlantParams().bouc_wen.A, rel=0.01)
+    model = replace(thesis_model(), bouc_wen=fitted)
+    got = tuning.tune(model, RATE).gains
+    want = scn.TUNED_GAINS[RATE]
+    for k in ('kp', 'ki', 'tracking_time_constant'):
+        assert getattr(got, k) == pytest.approx(want[k], rel=1e-6), k

@@ -41,6 +41,8 @@ nodes:
     sample_rate_hz: 0.0
 analysis:
   kind: cycles
+  # Also read the strain gauge, the signal the loop and the compensator act on.
+  gauge: true
 checks:
 - metric: hysteresis_percent
   min: 3.0

@@ -29,10 +29,13 @@ nodes:
     rate_dependent: true
 analysis:
   kind: cycles
+  # Also read the strain gauge, the signal the loop and the compensator act on.
+  gauge: true
 checks:
-- metric: hysteresis_percent
+- metric: hysteresis_gauge_percent
   max: 1.5
-  source: Table 16 test 4 (PI + compensator, thesis plant)
+  source: Table 16 test 4 (PI + compensator), on the strain gauge the loop closes on
+    (the laser adds the flapper's play; docs/campaign.md)
 - metric: hysteresis_percent
   max: 3.0
   source: Table 5

@@ -1,12 +1,12 @@
 # Fig. 61 / Fig. 62 (PI on the ramp)
 # The ramp of Fig. 59 in flapper metres with the PI controller on the strain gauge. The thesis
-# computed (9.823 - 9.593)/19 = 1.2 % hysteresis. Run at 2 kHz with the integral gain scaled down
-# to 2e9 V/(m s) (the default 5e9 is tuned for 10 kHz; a 20 s ramp needs no kHz bandwidth).
+# computed (9.823 - 9.593)/19 = 1.2 % hysteresis. Run at 2 kHz (a 20 s ramp needs no kHz bandwidth),
+# tuned profile with tune's 2 kHz gains (scenario.TUNED_GAINS).
 name: fig61_ramp_pi
 reproduces: Fig. 61 / Fig. 62 (PI on the ramp)
 description: The ramp of Fig. 59 in flapper metres with the PI controller on the strain gauge. The
-  thesis computed (9.823 - 9.593)/19 = 1.2 % hysteresis. Run at 2 kHz with the integral gain scaled
-  down to 2e9 V/(m s) (the default 5e9 is tuned for 10 kHz; a 20 s ramp needs no kHz bandwidth).
+  thesis computed (9.823 - 9.593)/19 = 1.2 % hysteresis. Run at 2 kHz (a 20 s ramp needs no kHz
+  bandwidth), tuned profile with tune's 2 kHz gains (scenario.TUNED_GAINS).
 thesis:
   hysteresis_percent: 1.2
 profiles: [thesis, tuned]
@@ -21,7 +21,6 @@ nodes:
     cycles: 3
   pi_controller:
     mode: pi
-    ki: 2000000000.0
 analysis:
   kind: cycles
 checks:

@@ -1,13 +1,13 @@
 # Section 4.4, Fig. 70
 # The thesis's chirp: 0.1-100 Hz in 100 s, closed loop, 1 um around 7.5 um. The thesis saw the
-# magnitude still above -3 dB at 100 Hz. 2 kHz loop with the integral gain scaled to 2e9 V/(m s)
+# magnitude still above -3 dB at 100 Hz. A 2 kHz loop (tuned profile: tune's 2 kHz gains, scenario.TUNED_GAINS)
 # keeps the 100 s run affordable; the bandwidth check is the thesis's (> 100 Hz) since the sweep
 # stops there.
 name: section44_chirp
 reproduces: Section 4.4, Fig. 70
 description: 'The thesis''s chirp: 0.1-100 Hz in 100 s, closed loop, 1 um around 7.5 um. The thesis
-  saw the magnitude still above -3 dB at 100 Hz. 2 kHz loop with the integral gain scaled to 2e9
-  V/(m s) keeps the 100 s run affordable; the bandwidth check is the thesis''s (> 100 Hz) since the
+  saw the magnitude still above -3 dB at 100 Hz. A 2 kHz loop (tuned profile: tune''s 2 kHz gains,
+  scenario.TUNED_GAINS) keeps the 100 s run affordable; the bandwidth check is the thesis''s (> 100 Hz) since the
   sweep stops there.'
 thesis:
   bandwidth_3db_hz: 100.0
@@ -25,7 +25,6 @@ nodes:
     method: linear
   pi_controller:
     mode: pi
-    ki: 2000000000.0
   plant_simulator:
     laser_rate_hz: 0.0
   hysteresis_analyzer:

@@ -2,13 +2,13 @@
 # Closed loop, 0-15 um sine at the flapper, 5 cycles at 0.05 Hz, PI with the Bouc-Wen feedforward
 # (Fig. 41), voltage amplifier. The thesis measured 1.0 % hysteresis (inner cycles averaged,
 # Section 4.3); ours must be at or below it. At 0.05 Hz the run is 100 s long: it runs at 1 kHz
-# with the integral gain scaled down to 1e9 V/(m s) (still a ~50 Hz loop, far above 0.05 Hz).
+# (tuned profile: tune's 1 kHz gains, scenario.TUNED_GAINS; still far faster than 0.05 Hz).
 name: table16_0p05hz_pi_comp
 reproduces: Table 16 test 2, Fig. 63
 description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 0.05 Hz, PI with the Bouc-Wen
   feedforward (Fig. 41), voltage amplifier. The thesis measured 1.0 % hysteresis (inner cycles averaged,
-  Section 4.3); ours must be at or below it. At 0.05 Hz the run is 100 s long: it runs at 1 kHz with
-  the integral gain scaled down to 1e9 V/(m s) (still a ~50 Hz loop, far above 0.05 Hz).'
+  Section 4.3); ours must be at or below it. At 0.05 Hz the run is 100 s long: it runs at 1 kHz
+  (tuned profile: tune''s 1 kHz gains, scenario.TUNED_GAINS; still far faster than 0.05 Hz).'
 thesis:
   hysteresis_percent: 1.0
 profiles: [thesis, tuned]
@@ -24,7 +24,6 @@ nodes:
     cycles: 5
   pi_controller:
     mode: pi_feedforward
-    ki: 1000000000.0
 analysis:
   kind: cycles
 checks:

@@ -43,15 +43,16 @@ _HANDOVER_STEP_V = thesis.SENSOR_NOISE_M / (
     * design.lever_ratio(thesis.FLAPPER_DF_M, thesis.FLAPPER_DP_M))
 
 
-# Issue 18 (docs/model.md section 9): what the thesis's assembly adds to the bare-APA fit.
-# Fitted so Fig. 60 comes out at 11.8 % open loop / 4.1 % compensated (thesis 12.6 / 5.26)
-# with the compensator of the bare APA: A x 0.75, B x 2.5 (Table 15's B spans 0.72-2.9 x
-# Table 12's). The flapper's play, 2 x 0.1 um of 15 um = 1.3 %, is the floor a loop closed
-# on the strain gauge leaves at the laser (Table 16 at 0.05 Hz: 1.0-1.3 %, Fig. 61: 1.2 %),
-# less what the loop's noise-driven jitter wears off it (docs/model.md section 9).
-ASSEMBLY_HYSTERESIS_FACTOR = 0.75
-ASSEMBLY_SHAPE_FACTOR = 2.5
-FLAPPER_HYSTERESIS_M = 0.1e-6
+# Issue 18 (docs/model.md section 9): what the thesis's assembly adds to the bare-APA fit,
+# fitted with the bare-APA compensator to Fig. 60 (12.6 % open loop, 5.26 % compensated,
+# the compensated loop the same way round as the open one) and Table 16 at 10 Hz (7 % PI,
+# 2 % PI + compensator): a wider (A x 1.6), rounder (B x 0.44) loop on the mounted stack.
+# The flapper's play, 2 x 0.08 um of 15 um = 1.07 %, is the floor a loop closed on the
+# strain gauge leaves at the laser (Table 16 at 0.05 Hz: 1.0-1.3 %), less what the loop's
+# noise-driven jitter wears off it.
+ASSEMBLY_HYSTERESIS_FACTOR = 1.6
+ASSEMBLY_SHAPE_FACTOR = 0.44
+FLAPPER_HYSTERESIS_M = 0.08e-6
 
 
 @dataclass(frozen=True)
@@ -76,8 +77,8 @@ class PlantParams:
     amp_bandwidth_hz: float = thesis.AMP_SLEW_V_PER_S / (math.pi * 170.0)
     # Charge drive: hysteresis left above the corner (literature: 80-90 % less; the
     # value and corner are fitted to Table 17 in docs/model.md).
-    charge_hysteresis_factor: float = 0.05
-    charge_corner_hz: float = 0.1
+    charge_hysteresis_factor: float = 0.065
+    charge_corner_hz: float = 0.09
     internal_rate_hz: float = 100e3
     strain_gauge_rate_hz: float = 0.0        # 0: sampled every control step
     laser_rate_hz: float = thesis.LASER_RATE_HZ
@@ -127,11 +128,15 @@ class PlantParams:
     @property
     def mounted_bouc_wen(self):
         """The stack's Bouc-Wen set in this setup: A and B × the assembly factors if mounted."""
+        return self.mount(self.bouc_wen)
+
+    def mount(self, bw):
+        """Return the bare-APA set `bw` as the mounted stack has it (the assembly factors)."""
         if not self.flapper_mounted or (self.assembly_hysteresis_factor,
                                         self.assembly_shape_factor) == (1.0, 1.0):
-            return self.bouc_wen
-        return replace(self.bouc_wen, A=self.bouc_wen.A * self.assembly_hysteresis_factor,
-                       B=self.bouc_wen.B * self.assembly_shape_factor)
+            return bw
+        return replace(bw, A=bw.A * self.assembly_hysteresis_factor,
+                       B=bw.B * self.assembly_shape_factor)
 
     def problems(self):
         """Return the reasons these settings are unusable (empty when fine)."""

@@ -76,10 +76,11 @@ MODEL_SPECS = [
           'full-power bandwidth slew/(pi*170 V), docs/model.md', min=1.0, max=1e6),
     Param('charge_hysteresis_factor', _D.charge_hysteresis_factor,
           'Charge drive: share of the voltage-drive hysteresis left above the corner', '1',
-          'fitted to Table 17, docs/model.md', min=0.0, max=1.0),
+          'fitted to Table 17 on the assembly, docs/model.md section 6', min=0.0, max=1.0),
     Param('charge_corner_hz', _D.charge_corner_hz,
           'Charge drive: DC-stabilisation corner below which the stack is voltage driven',
-          'Hz', 'fitted to Table 17, docs/model.md', min=1e-4, max=1e3),
+          'Hz', 'fitted to Table 17 on the assembly, docs/model.md section 6', min=1e-4,
+          max=1e3),
     Param('internal_rate_hz', _D.internal_rate_hz, 'Internal integration rate of the plant',
           'Hz', 'docs/model.md', min=1e3, max=1e7, read_only=True),
     Param('strain_gauge_rate_hz', _D.strain_gauge_rate_hz,
@@ -124,16 +125,16 @@ MODEL_SPECS = [
           'terms below)', '', 'Section 3.4.5 and 4.2: Table 12 and Table 15 were measured '
           'on the bare APA, Fig. 60 and Tables 16-17 on the assembly'),
     Param('assembly_hysteresis_factor', _D.assembly_hysteresis_factor, "Mounted assembly's "
-          "Bouc-Wen A over the bare APA's (bouc_wen_A)", '1', 'Fig. 60 open loop 12.6 % / '
-          'compensated 5.26 % with the bare-APA compensator, docs/model.md section 9',
-          min=0.01, max=10.0),
+          "Bouc-Wen A over the bare APA's (bouc_wen_A)", '1', 'Fig. 60 (12.6 % open loop, '
+          '5.26 % with the bare-APA compensator) and Table 16 at 10 Hz (7 % PI, 2 % PI + '
+          'compensator), docs/model.md section 9', min=0.01, max=10.0),
     Param('assembly_shape_factor', _D.assembly_shape_factor, "Mounted assembly's Bouc-Wen B "
-          "over the bare APA's (bouc_wen_B)", '1', "Fig. 60; Table 15's B spans 0.72-2.9 x "
-          "Table 12's, docs/model.md section 9", min=0.01, max=10.0),
+          "over the bare APA's (bouc_wen_B)", '1', 'Fig. 60 and Table 16 at 10 Hz, fitted '
+          'with assembly_hysteresis_factor, docs/model.md section 9', min=0.01, max=10.0),
     Param('flapper_hysteresis_m', _D.flapper_hysteresis_m, 'Half-width of the play (lost '
           'motion) between the APA tip (strain gauge) and the nozzle point (laser), at the '
-          'nozzle point', 'm', 'Table 16 at 0.05 Hz (1.0-1.3 %) and Fig. 61 (1.2 %) closed '
-          'on the gauge, docs/model.md section 9', min=0.0, max=5e-6),
+          'nozzle point', 'm', 'Table 16 at 0.05 Hz (1.0-1.3 %) and at 10 Hz (2 %, PI + '
+          'compensator) closed on the gauge, docs/model.md section 9', min=0.0, max=5e-6),
 ]
 
 RUN_SPECS = [
