@@ -25,6 +25,8 @@ import sys
 import threading
 import time
 
+import numpy as np
+
 from . import scenario as scn
 from .graph import Client, Collector, Graph, graph_parameters, NodeDied, run_lockstep
 
@@ -230,6 +232,8 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     report = analyze_bag(bag_path, run_dir)
     if sc.analysis.get('gauge'):
         report.update(gauge_figures(bag_path))
+    if sc.analysis.get('model_error'):
+        report['model_error_percent'] = model_error_percent(bag_path, compensator)
     report['scenario'] = run_name(sc, profile)
     report['reproduces'] = sc.reproduces
     report['thesis'] = sc.thesis
@@ -260,6 +264,24 @@ def gauge_figures(bag_path):
     from .analyze import analyze_bag
     g = analyze_bag(bag_path, None, {'output_signal': 'strain_gauge'}, plots=False)
     return {new: g.get(old) for old, new in GAUGE_KEYS.items()}
+
+
+def model_error_percent(bag_path, compensator=None):
+    """Section 4.2's model-vs-measurement figure of an open-loop bare-APA bag (%).
+
+    The compensator's Bouc-Wen model (``compensator``: bouc_wen_* values, the campaign's
+    identified set; else the compensator node's default, Table 12) run forward on the
+    recorded stack voltage from rest, against the laser: max |model - measured| per 80 um
+    of full stroke, as Figs. 48-56 quote it.
+    """
+    from .core import thesis
+    from .core.bouc_wen import BoucWen, BoucWenParams
+    from .identify import load_run
+    run = load_run(bag_path)
+    values = {k[len('bouc_wen_'):]: float(v) for k, v in (compensator or {}).items()
+              if k.startswith('bouc_wen_')}
+    model = np.asarray(BoucWen(BoucWenParams(**values)).simulate(run.v))
+    return float(100.0 * np.max(np.abs(model - run.y)) / thesis.MODEL_ERROR_STROKE_M)
 
 
 def _drain(client, recorder, collector):

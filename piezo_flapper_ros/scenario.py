@@ -18,7 +18,9 @@ A scenario is a YAML mapping (config/scenarios/*.yaml):
     bouc_wen_set: table12               # optional: a named set for the compensator
     profiles: [thesis, tuned]           # controller profiles to run (default [thesis])
     identifies: false                   # the campaign's identification run (issue 18)
-    analysis: {kind: cycles|step|chirp, gauge: false}   # gauge: also read the strain gauge
+    analysis: {kind: cycles|step|chirp, gauge: false, model_error: false}
+                                        # gauge: also read the strain gauge; model_error:
+                                        # Section 4.2's model-vs-measurement figure
     checks:                             # pass/fail against the thesis and the specs
       - {metric: hysteresis_percent, max: 2.0, source: Table 16}   # profile: X limits it
 
@@ -194,11 +196,12 @@ def load(path):
     if kind not in ANALYSIS_KINDS:
         raise ScenarioError(f'{where}: analysis.kind: expected one of '
                             f'{", ".join(ANALYSIS_KINDS)}, got {kind!r}')
-    if not isinstance(data['analysis'].get('gauge', False), bool):
-        raise ScenarioError(f'{where}: analysis.gauge: expected true or false, got '
-                            f'{data["analysis"]["gauge"]!r}')
-    if data['analysis'].get('gauge') and kind != 'cycles':
-        raise ScenarioError(f'{where}: analysis.gauge: needs analysis.kind cycles')
+    for flag in ('gauge', 'model_error'):
+        if not isinstance(data['analysis'].get(flag, False), bool):
+            raise ScenarioError(f'{where}: analysis.{flag}: expected true or false, got '
+                                f'{data["analysis"][flag]!r}')
+        if data['analysis'].get(flag) and kind != 'cycles':
+            raise ScenarioError(f'{where}: analysis.{flag}: needs analysis.kind cycles')
     for i, check in enumerate(data.get('checks', [])):
         if not isinstance(check, dict) or 'metric' not in check or \
                 not set(check) <= CHECK_KEYS or not ({'max', 'min'} & set(check)):

@@ -244,3 +244,26 @@ def test_gauge_figures_read_the_strain_gauge_of_the_same_bag(tmp_path):
         100.0 * math.sin(0.01), rel=0.02)
     assert got['hysteresis_gauge_thesis_percent']['mean'] == pytest.approx(
         100.0 * math.sin(0.01), rel=0.02)
+
+
+def test_model_error_is_the_compensators_model_against_the_laser(tmp_path):
+    # Section 4.2's figure: the laser is the model's output on the recorded voltage plus a
+    # 0.8 um offset, so max |model - measured| is 0.8 um of the 80 um stroke, 1.0 %.
+    import numpy as np
+    from piezo_flapper_ros.bag.reader import encode_joint_state
+    from piezo_flapper_ros.bag.recorder import write_bag
+    from piezo_flapper_ros.core.bouc_wen import BoucWen, BoucWenParams
+    js = 'sensor_msgs/msg/JointState'
+    comp = {'bouc_wen_A': 2.1e-7, 'bouc_wen_B': 0.025, 'bouc_wen_C': 0.002,
+            'bouc_wen_d': 6.0e-7, 'bouc_wen_n': 1.0}
+    t = np.arange(2001) * 1e-3
+    v = 75.0 * (1.0 - np.cos(2.0 * np.pi * t))
+    y = np.asarray(BoucWen(BoucWenParams(A=2.1e-7, B=0.025, C=0.002, d=6.0e-7)).simulate(v))
+    msgs = [('/measurement', i, encode_joint_state(int(round(ti * 1e9)), ('laser',),
+                                                   (yi + 0.8e-6,), (vi,)))
+            for i, (ti, vi, yi) in enumerate(zip(t, v, y))]
+    write_bag(tmp_path / 'b', {'/measurement': js}, msgs, {'analysis': {'kind': 'sine'}})
+    got = experiment.model_error_percent(str(tmp_path / 'b'), comp)
+    assert got == pytest.approx(1.0, rel=1e-6)
+    # Without a compensator: the compensator node's default, Table 12, another model.
+    assert experiment.model_error_percent(str(tmp_path / 'b')) != pytest.approx(1.0)

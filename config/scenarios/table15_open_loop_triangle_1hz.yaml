@@ -13,6 +13,8 @@ description: Open loop, a triangle of 0-150 V at the piezo at 1 Hz, the APA free
   short.
 thesis:
   hysteresis_percent: 13.84
+  # Section 4.2: max |model - measured| per 80 um of full stroke (Figs. 48-56).
+  model_error_percent: 1.1
 control_rate_hz: 1000.0
 seed: 0
 quick: false
@@ -35,6 +37,8 @@ nodes:
     stroke_limit_m: 0.001
 analysis:
   kind: cycles
+  # The compensator's model against this run (Section 4.2, Figs. 47-56).
+  model_error: true
 checks:
 - metric: hysteresis_percent
   min: 10.26
@@ -42,3 +46,6 @@ checks:
 - metric: hysteresis_percent
   max: 14.97
   source: Table 15 band, high end
+- metric: model_error_percent
+  max: 3.0
+  source: 'Section 4.2: model and experiment differ by up to about 3 % of the 80 um stroke'

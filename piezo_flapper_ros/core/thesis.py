@@ -112,6 +112,11 @@ FIG61_PI_HYS_PERCENT = 1.2           # (9.823 - 9.593) / 19 um
 # Table 16: closed loop 0-15 um, 5 cycles; hysteresis % (PI, PI + compensator).
 TABLE16 = {0.05: (1.3, 1.0), 1.0: (1.7, 1.5), 10.0: (7.0, 2.0)}
 CLOSED_LOOP_STROKE_M = 15.0 * UM
+# Section 4.2 (Figs. 48-56): model-vs-measurement differences are quoted per 80 um of full
+# stroke, max |difference| at each test frequency, sine and triangle (about 2 % or less).
+MODEL_ERROR_STROKE_M = 80.0 * UM
+MODEL_ERROR_PERCENT = {'sine': {0.05: 1.6, 0.1: 1.7, 0.5: 2.3, 1.0: 2.0},
+                       'triangle': {0.05: 0.8, 0.1: 0.7, 0.5: 0.9, 1.0: 1.1}}
 CYCLES = 5
 
 # Table 17: charge amplifier, open loop, 0-15 um, 5 cycles; hysteresis %.
