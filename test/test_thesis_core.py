@@ -162,7 +162,7 @@ def test_fig60_on_the_assembly_with_the_bare_apa_compensator():
     """Fig. 60 on the default plant (issue 18) with the compensator's Table 12 set.
 
     The plant is the flapper-loaded assembly, the compensator the bare-APA fit, as in the
-    thesis: open loop 12.82 %, compensated 3.83 % (binned reading) against the thesis's
+    thesis: open loop 13.48 %, compensated 4.81 % (binned reading) against the thesis's
     12.6 / 5.26 %. Issue 18's goal is within 1.5 points of each; before issue 18 the
     compensator inverted the plant's own set (0.088 %), so the compensated figure must
     also stay well above that.
@@ -170,9 +170,9 @@ def test_fig60_on_the_assembly_with_the_bare_apa_compensator():
     ol, ff = _ramp_runs()
     assert abs(ol - thesis.FIG60_OPEN_LOOP_HYS_PERCENT) <= 1.5
     assert abs(ff - thesis.FIG60_COMPENSATED_HYS_PERCENT) <= 1.5
-    # No inverse crime: the compensator leaves a loop of its own (measured 3.83 %).
+    # No inverse crime: the compensator leaves a loop of its own (measured 4.81 %).
     assert ff >= 2.0
-    # It still helps: the thesis cut 12.6 % to 5.26 % (a factor 2.4); ours 3.3.
+    # It still helps: the thesis cut 12.6 % to 5.26 % (a factor 2.4); ours 2.8.
     assert ol / ff >= thesis.FIG60_OPEN_LOOP_HYS_PERCENT / thesis.FIG60_COMPENSATED_HYS_PERCENT
 
 
