@@ -33,6 +33,5 @@ analysis:
   kind: chirp
 checks:
 - metric: bandwidth_3db_hz
-  profile: tuned
   min: 100.0
-  source: Section 4.4 / Fig. 70
+  source: Section 4.4 / Fig. 70 (both profiles)

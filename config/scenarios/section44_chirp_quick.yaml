@@ -37,3 +37,7 @@ checks:
   profile: tuned
   min: 150.0
   source: Table 7
+- metric: bandwidth_3db_hz
+  profile: thesis
+  min: 100.0
+  source: Section 4.4 / Fig. 70 (magnitude above -3 dB at 100 Hz)
