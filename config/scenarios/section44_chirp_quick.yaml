@@ -1,11 +1,11 @@
 # Section 4.4, Fig. 70 (short sweep)
-# A short closed-loop sweep, 1-300 Hz in 2 s at 1 um around 7.5 um, PI + compensator at 10 kHz,
+# A short closed-loop sweep, 1-300 Hz in 2 s at 1 um around 7.5 um, PI alone at 10 kHz,
 # laser at the loop rate: the quick stand-in for the thesis's 100 s 0.1-100 Hz chirp
 # (section44_chirp). Table 7 asks > 150 Hz at -3 dB or 90 deg; the thesis saw the magnitude still
 # above -3 dB at 100 Hz.
 name: section44_chirp_quick
 reproduces: Section 4.4, Fig. 70 (short sweep)
-description: 'A short closed-loop sweep, 1-300 Hz in 2 s at 1 um around 7.5 um, PI + compensator
+description: 'A short closed-loop sweep, 1-300 Hz in 2 s at 1 um around 7.5 um, PI alone
   at 10 kHz, laser at the loop rate: the quick stand-in for the thesis''s 100 s 0.1-100 Hz chirp
   (section44_chirp). Table 7 asks > 150 Hz at -3 dB or 90 deg; the thesis saw the magnitude still
   above -3 dB at 100 Hz.'
