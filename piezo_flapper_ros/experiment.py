@@ -25,6 +25,8 @@ import sys
 import threading
 import time
 
+import numpy as np
+
 from . import scenario as scn
 from .graph import Client, Collector, Graph, graph_parameters, NodeDied, run_lockstep
 
@@ -228,6 +230,10 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
         client.close()
     wall = time.monotonic() - t_wall
     report = analyze_bag(bag_path, run_dir)
+    if sc.analysis.get('gauge'):
+        report.update(gauge_figures(bag_path))
+    if sc.analysis.get('model_error'):
+        report['model_error_percent'] = model_error_percent(bag_path, compensator)
     report['scenario'] = run_name(sc, profile)
     report['reproduces'] = sc.reproduces
     report['thesis'] = sc.thesis
@@ -242,6 +248,40 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     with open(os.path.join(run_dir, 'report.json'), 'w') as f:
         json.dump(report, f, indent=2, sort_keys=True, default=_json_default)
     return report
+
+
+GAUGE_KEYS = {'hysteresis_percent': 'hysteresis_gauge_percent',
+              'hysteresis_thesis_percent': 'hysteresis_gauge_thesis_percent'}
+
+
+def gauge_figures(bag_path):
+    """Return the bag's hysteresis read on the strain gauge (the signal the loop closes on).
+
+    A scenario with `analysis: {gauge: true}` reports it beside the laser's figures: on the
+    mounted flapper the laser sees the play between gauge and nozzle (docs/model.md
+    section 9), which no compensator or loop on the gauge can reach (docs/campaign.md).
+    """
+    from .analyze import analyze_bag
+    g = analyze_bag(bag_path, None, {'output_signal': 'strain_gauge'}, plots=False)
+    return {new: g.get(old) for old, new in GAUGE_KEYS.items()}
+
+
+def model_error_percent(bag_path, compensator=None):
+    """Section 4.2's model-vs-measurement figure of an open-loop bare-APA bag (%).
+
+    The compensator's Bouc-Wen model (``compensator``: bouc_wen_* values, the campaign's
+    identified set; else the compensator node's default, Table 12) run forward on the
+    recorded stack voltage from rest, against the laser: max |model - measured| per 80 um
+    of full stroke, as Figs. 48-56 quote it.
+    """
+    from .core import thesis
+    from .core.bouc_wen import BoucWen, BoucWenParams
+    from .identify import load_run
+    run = load_run(bag_path)
+    values = {k[len('bouc_wen_'):]: float(v) for k, v in (compensator or {}).items()
+              if k.startswith('bouc_wen_')}
+    model = np.asarray(BoucWen(BoucWenParams(**values)).simulate(run.v))
+    return float(100.0 * np.max(np.abs(model - run.y)) / thesis.MODEL_ERROR_STROKE_M)
 
 
 def _drain(client, recorder, collector):
