@@ -1,10 +1,17 @@
-"""Test isolation: every test gets its own ROS_DOMAIN_ID and loopback-only discovery."""
+"""Test isolation: every test gets its own ROS_DOMAIN_ID and loopback-only discovery.
+
+Under pytest-xdist (scripts/test.sh runs two workers) the domains are claimed across
+the workers as across concurrent runs, a test marked `alone` runs while no other test
+of the session does, and the controller alone cleans /dev/shm and writes the profile.
+"""
 
 import faulthandler
 import fcntl
 import os
 import re
 import resource
+import shutil
+import tempfile
 import time
 
 import pytest
@@ -44,17 +51,37 @@ def _claim_domain():
     raise RuntimeError('no free ROS_DOMAIN_ID in 1..101')
 
 
-@pytest.fixture(autouse=True)
-def ros_isolation(monkeypatch):
-    """Give this test a domain nobody else uses, and keep discovery on loopback."""
+def _isolate(monkeypatch):
     domain, lock = _claim_domain()
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     monkeypatch.delenv('ROS_STATIC_PEERS', raising=False)
+    return domain, lock
+
+
+@pytest.fixture(autouse=True)
+def ros_isolation(monkeypatch):
+    """Give this test a domain nobody else uses, and keep discovery on loopback."""
+    domain, lock = _isolate(monkeypatch)
     try:
         yield domain
     finally:
         lock.close()
+
+
+@pytest.fixture(scope='module')
+def module_ros_isolation():
+    """ros_isolation for a module fixture that runs nodes.
+
+    A module fixture is set up before the first test's own fixtures: without this it
+    would run in the default domain 0, with the default discovery range.
+    """
+    with pytest.MonkeyPatch.context() as mp:
+        domain, lock = _isolate(mp)
+        try:
+            yield domain
+        finally:
+            lock.close()
 
 
 # Where the suite's time goes, load or not: PFR_TEST_PROFILE=<file> writes each test's
@@ -78,14 +105,54 @@ def _real_stderr(config):
     return _stderr_fd[0]
 
 
+def _worker(config):
+    """Return the xdist worker id ('gw0', ...), or '' in the controller or a plain run."""
+    return getattr(config, 'workerinput', {}).get('workerid', '')
+
+
+# The session's lock files for `alone` tests, made by the controller (or a plain run)
+# and inherited by the workers it starts.
+_ALONE_ENV = 'PFR_TEST_ALONE_DIR'
+_alone_dir = []
+
+
+def _take_turn(item):
+    """Hold this test's turn: shared for most, exclusive for an `alone` test.
+
+    Two flock files: a gate, held briefly (shared) by a test about to start and for the
+    whole test (exclusive) by an `alone` one, so that no new test starts once an
+    `alone` test waits; and the run lock, shared by running tests, exclusive for the
+    `alone` one, which so waits for the tests under way to end. Only in xdist workers.
+    """
+    folder = os.environ.get(_ALONE_ENV)
+    if not _worker(item.config) or not folder:
+        return []
+    gate = open(os.path.join(folder, 'gate'), 'a')
+    run = open(os.path.join(folder, 'run'), 'a')
+    if item.get_closest_marker('alone') is not None:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(run, fcntl.LOCK_EX)
+    else:
+        fcntl.flock(gate, fcntl.LOCK_SH)
+        fcntl.flock(run, fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+    return [gate, run]
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     """End the run with every thread's stack if a test is stuck past _HANG_S.
 
-    Around the whole item, module fixtures it sets up or tears down included.
+    Around the whole item, module fixtures it sets up or tears down included; the
+    `alone` turn (_take_turn) covers the same span.
     """
+    locks = _take_turn(item)
+    # A test given a longer limit than pytest.ini's (@pytest.mark.timeout) gets as much
+    # more here: pytest-timeout acts first, and only this one below Python.
+    limit = item.get_closest_marker('timeout')
+    hang_s = max(_HANG_S, 1.5 * float(limit.args[0])) if limit and limit.args else _HANG_S
     # faulthandler's watchdog is a C thread: it acts even when Python cannot.
-    faulthandler.dump_traceback_later(_HANG_S, exit=True, file=_real_stderr(item.config))
+    faulthandler.dump_traceback_later(hang_s, exit=True, file=_real_stderr(item.config))
     wall, cpu = time.monotonic(), _cpu_s() if _PROFILE else 0.0
     try:
         yield
@@ -93,6 +160,8 @@ def pytest_runtest_protocol(item, nextitem):
         faulthandler.cancel_dump_traceback_later()
         if _PROFILE:
             _profile.append((time.monotonic() - wall, _cpu_s() - cpu, item.nodeid))
+        for f in locks:
+            f.close()
 
 
 # Fast DDS shared-memory files: a segment or port is in use while its lock file
@@ -147,12 +216,52 @@ def remove_stale_shm(before):
     return removed
 
 
+def pytest_configure(config):
+    # Only when workers will be started (-n): a plain run has nobody to wait for.
+    if not _worker(config) and getattr(config.option, 'numprocesses', None):
+        _alone_dir.append(tempfile.mkdtemp(prefix='pfr-alone-'))
+        os.environ[_ALONE_ENV] = _alone_dir[0]
+
+
 def pytest_sessionstart(session):
     _shm_before.update(_shm_names())
 
 
 def pytest_sessionfinish(session, exitstatus):
-    remove_stale_shm(_shm_before)
+    if _worker(session.config):
+        # To the controller with the worker's last message (pytest_testnodedown).
+        session.config.workeroutput['pfr_profile'] = list(_profile)
+    else:
+        # The controller ends after its workers: a worker's cleanup could take the
+        # files of a node the other worker is just starting.
+        remove_stale_shm(_shm_before)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """Take a finished xdist worker's profile rows (the controller writes them all)."""
+    _profile.extend(tuple(row) for row in getattr(node, 'workeroutput', {}).get(
+        'pfr_profile', ()))
+
+
+# Seconds per test file (its tests' setup, call and teardown, module fixtures included),
+# after --durations: where the suite's time goes, in every CI log. Under xdist the
+# controller receives every worker's reports.
+_file_s = {}
+
+
+def pytest_runtest_logreport(report):
+    path = report.nodeid.split('::', 1)[0]
+    _file_s[path] = _file_s.get(path, 0.0) + report.duration
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_terminal_summary(terminalreporter):
+    if not _file_s or _worker(terminalreporter.config):
+        return
+    terminalreporter.write_sep('=', 'seconds per test file (setup, call and teardown)')
+    for path, s in sorted(_file_s.items(), key=lambda kv: -kv[1]):
+        terminalreporter.write_line(f'{s:8.1f}  {path}')
 
 
 def _cpu_s():
@@ -162,7 +271,9 @@ def _cpu_s():
 
 
 def pytest_unconfigure(config):
-    if _PROFILE and _profile:
+    for folder in _alone_dir:
+        shutil.rmtree(folder, ignore_errors=True)
+    if _PROFILE and _profile and not _worker(config):
         with open(_PROFILE, 'w') as f:
             f.write('wall_s\tcpu_s\ttest\n')
             for wall, cpu, name in sorted(_profile, reverse=True):

@@ -466,6 +466,7 @@ def _graph_helpers():
     return hb
 
 
+@pytest.mark.alone          # the SCHED_FIFO loop of test_hardware_bridge.py
 def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(tmp_path):
     """Bridge + emulator processes; an attacker socket forges, in version 1 and 2.
 

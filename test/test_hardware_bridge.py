@@ -42,6 +42,10 @@ from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
 from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
 from records import spin_until_quiet
 
+# Real-time loops under SCHED_FIFO, bounded by what they measured: none of the suite's
+# own tests beside them (pytest.ini).
+pytestmark = pytest.mark.alone
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 500.0           # Hz, module docstring
 DT_NS = 2_000_000

@@ -32,6 +32,9 @@ from piezo_flapper_ros.nodes.common import (entry, joint_state, lockstep_publish
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
 from records import BySender, spin_until_quiet
 
+# Every test here measures the host's deadlines: none of the suite's own tests beside it.
+pytestmark = pytest.mark.alone
+
 RATE = 500.0                 # Hz, module docstring
 F = 1.0                      # Hz, Table 16's middle point
 CYCLES = 4
