@@ -90,14 +90,41 @@ def _plant_status(diags):
     return {kv.key: kv.value for kv in last.values}
 
 
+# The 10 Hz, 4-cycle runs on a stack that is PLANT_SET itself (assembly terms neutral):
+# the fixed Table 12 compensator composed, the adaptive one composed and as processes.
+# Lockstep runs do not depend on when they run: the tests below share them.
+ADAPT_F, ADAPT_CYCLES = 10.0, 4
+_ADAPT_PLANT = {**_bw(PLANT_SET), **MODEL_TERMS}
+
+
+@pytest.fixture(scope='module')
+def fixed_run(module_ros_isolation):
+    return _run(_params(ADAPT_F, ADAPT_CYCLES, {**_bw(SEED)}, _ADAPT_PLANT), ADAPT_F,
+                ADAPT_CYCLES)[0]
+
+
+@pytest.fixture(scope='module')
+def adaptive_runs():
+    """adaptive_runs(processes) -> the collector of that run, made by the first test asking.
+
+    Each run then counts against the time limit (pytest.ini) of the test that made it.
+    """
+    runs = {}
+    params = _params(ADAPT_F, ADAPT_CYCLES, {**_bw(SEED), 'adaptive': True}, _ADAPT_PLANT)
+
+    def get(processes):
+        if processes not in runs:
+            runs[processes] = _run(params, ADAPT_F, ADAPT_CYCLES, processes=processes,
+                                   topics=('compensator_estimate',))[0]
+        return runs[processes]
+    return get
+
+
 @pytest.mark.parametrize('processes', [False, True], ids=['composed', 'processes'])
-def test_adaptive_compensator_node_finds_the_plant_set_and_beats_the_fixed_one(processes):
-    f, cycles = 10.0, 4
-    # The stack is PLANT_SET itself (assembly terms neutral): the estimate must find it.
-    plant = {**_bw(PLANT_SET), **MODEL_TERMS}
-    fixed, _ = _run(_params(f, cycles, {**_bw(SEED)}, plant), f, cycles)
-    adapt, _ = _run(_params(f, cycles, {**_bw(SEED), 'adaptive': True}, plant), f, cycles,
-                    processes=processes, topics=('compensator_estimate',))
+def test_adaptive_compensator_node_finds_the_plant_set_and_beats_the_fixed_one(
+        processes, fixed_run, adaptive_runs):
+    # The estimate must find the stack's set.
+    fixed, adapt = fixed_run, adaptive_runs(processes)
     est = _estimates(adapt)
     assert len(est) > 10, 'the estimator published too few estimates'
     true = np.array([PLANT_SET.A, PLANT_SET.B, PLANT_SET.C])
@@ -121,11 +148,14 @@ def test_adaptive_compensator_node_finds_the_plant_set_and_beats_the_fixed_one(p
     assert h_adapt < h_fixed
 
 
-def test_adaptive_runs_are_bit_identical_composed_and_as_processes():
-    f, cycles = 10.0, 2
-    params = _params(f, cycles, {**_bw(SEED), 'adaptive': True}, _bw(PLANT_SET))
-    a, _ = _run(params, f, cycles, topics=('compensator_estimate',))
-    b, _ = _run(params, f, cycles, processes=True, topics=('compensator_estimate',))
+def test_adaptive_runs_are_bit_identical_composed_and_as_processes(adaptive_runs):
+    """The adaptive 10 Hz runs of the test above, composed and as processes, to the bit.
+
+    Four cycles on PLANT_SET with the assembly terms neutral; this test ran its own two
+    runs, two cycles on the default assembly terms, before they were shared. The
+    processes-equal-composed property on the default plant is test_graph.py's.
+    """
+    a, b = adaptive_runs(False), adaptive_runs(True)
 
     def trace(col):
         seen = {}

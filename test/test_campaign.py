@@ -20,12 +20,23 @@ SUBSET = ['table16_10hz_pi_comp', 'section44_step']
 
 @pytest.fixture(scope='module')
 def campaigns(tmp_path_factory):
+    """campaigns(processes) -> (exit status, output folder): each mode's run, made once.
+
+    Made by the first test that asks for it: each mode's run then counts against that
+    test's time limit (pytest.ini), not both against the first test's setup (on a host
+    at load 15 the two took more than its 300 s), and runs in that test's ROS domain
+    (a module fixture's setup ran in the default domain 0).
+    """
     out = {}
-    for processes in (False, True):
-        d = tmp_path_factory.mktemp('processes' if processes else 'composed')
-        args = ['--out', str(d), '--only', *SUBSET] + (['--processes'] if processes else [])
-        out[processes] = (campaign.main(args), d)
-    return out
+
+    def get(processes):
+        if processes not in out:
+            d = tmp_path_factory.mktemp('processes' if processes else 'composed')
+            args = ['--out', str(d), '--only', *SUBSET] + (['--processes'] if processes
+                                                           else [])
+            out[processes] = (campaign.main(args), d)
+        return out[processes]
+    return get
 
 
 def _summary(d):
@@ -33,10 +44,18 @@ def _summary(d):
         return json.load(f)
 
 
-def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns):
+# Each mode's campaign (5 runs, 13,600 lockstep steps) took 80-100 s on a quiet host and
+# 300-310 s at load 15: pytest.ini's 300 s hang limit is raised for the two tests that
+# make them (test_both_modes_give_the_same_figures makes them if these did not).
+CAMPAIGN_TIMEOUT_S = 900
+
+
+@pytest.mark.timeout(CAMPAIGN_TIMEOUT_S)
+@pytest.mark.parametrize('mode', [False, True], ids=['composed', 'processes'])
+def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns, mode):
     from piezo_flapper_ros.core.plant import PlantParams
     mounted = PlantParams().mounted_bouc_wen
-    for processes, (code, d) in campaigns.items():
+    for processes, (code, d) in {mode: campaigns(mode)}.items():   # one mode per test
         s = _summary(d)
         # The identification run first, then each scenario (file order) under both
         # profiles.
@@ -74,9 +93,10 @@ def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns):
         assert os.path.isfile(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'loops.png'))
 
 
+@pytest.mark.timeout(2 * CAMPAIGN_TIMEOUT_S)
 def test_both_modes_give_the_same_figures(campaigns):
-    a = {r['scenario']: r for r in _summary(campaigns[False][1])['runs']}
-    b = {r['scenario']: r for r in _summary(campaigns[True][1])['runs']}
+    a = {r['scenario']: r for r in _summary(campaigns(False)[1])['runs']}
+    b = {r['scenario']: r for r in _summary(campaigns(True)[1])['runs']}
     assert set(a) == set(b)
     for name in a:
         assert [c['measured'] for c in a[name]['checks']] == \

@@ -97,9 +97,19 @@ def _hysteresis(collector):
     return [m.position[1] for m in collector.messages['analysis']]
 
 
-def test_composed_closed_loop_meets_table16_and_equals_core_run():
-    cycles = 3
-    col = _run(_params(cycles), cycles=cycles)
+# The composed 3-cycle run of the default graph: the Table 16 test's and the live-ki
+# test's baseline (one run, shared: a lockstep run does not depend on when it runs).
+BASE_CYCLES = 3
+
+
+@pytest.fixture(scope='module')
+def base_run(module_ros_isolation):
+    return _run(_params(BASE_CYCLES), cycles=BASE_CYCLES)
+
+
+def test_composed_closed_loop_meets_table16_and_equals_core_run(base_run):
+    cycles = BASE_CYCLES
+    col = base_run
     # Table 16 #6: PI + compensator at 10 Hz, thesis 2 %.
     hys = _hysteresis(col)
     assert len(hys) == cycles
@@ -228,8 +238,8 @@ def test_processes_give_bit_identical_results_to_composed():
     assert _hysteresis(composed) == _hysteresis(separate)
 
 
-def test_live_ki_change_takes_effect_without_a_bump():
-    cycles = 3
+def test_live_ki_change_takes_effect_without_a_bump(base_run):
+    cycles = BASE_CYCLES
     new_ki = 2.0e9
     events = []
 
@@ -244,7 +254,6 @@ def test_live_ki_change_takes_effect_without_a_bump():
         assert client.spin_until(lambda: collector.last_stamp_ns >= half, 120.0)
         assert client.set_parameters('/pi_controller', {'ki': new_ki}) == [(True, '')]
 
-    base_run = _run(_params(cycles), cycles=cycles)
     changed = _run(_params(cycles), cycles=cycles, during=change_mid_run)
     drive, baseline = _common(_drives(changed), _drives(base_run),
                               int(round(cycles / F * RATE)))
