@@ -68,15 +68,19 @@ class _Run:
     """One split run: the nodes on hosts A and B, the runner on A, its events in a queue."""
 
     def __init__(self, a, b, params, domain, tmp_path, end_ns, timeout, marks_ns=(),
-                 safe_voltage=SAFE_V, static_peers=False, discovery_range='SUBNET'):
+                 safe_voltage=SAFE_V, static_peers=False, discovery_range='SUBNET',
+                 lease_s=None):
         self.tmp = tmp_path
         self.events = queue.Queue()
+        self.seen = {}      # the first event of each name, as the reader got it
         self.log = {}
         self.bag = str(tmp_path / 'bag')
         env = {}
         for host, other in ((a, b), (b, a)):
             e = host.ros_env(domain, discovery_range, [other] if static_peers else ())
             e['PYTHONPATH'] = ROOT + os.pathsep + e.get('PYTHONPATH', '')
+            if lease_s is not None:
+                e['FASTDDS_DEFAULT_PROFILES_FILE'] = _lease_profile(tmp_path, lease_s)
             env[host.netns] = e
         import yaml
         for host, names in ((a, HOST_A), (b, HOST_B)):
@@ -107,9 +111,11 @@ class _Run:
     def _read(self):
         for line in self.runner.stdout:
             try:
-                self.events.put(json.loads(line))
+                ev = json.loads(line)
             except ValueError:
-                pass
+                continue
+            self.seen.setdefault(ev['event'], ev)
+            self.events.put(ev)
         self.events.put({'event': 'exit'})
 
     def expect(self, name, timeout):
@@ -141,6 +147,33 @@ class _Run:
             text = path.read_text() if path.exists() else ''
             out.append(f'\n--- {name} ---\n' + '\n'.join(text.splitlines()[-15:]))
         return ''.join(out)
+
+
+def _lease_profile(tmp_path, lease_s):
+    """A Fast DDS XML profile: every participant's lease `lease_s`, announced 4 times in it."""
+    path = tmp_path / 'lease.xml'
+
+    def duration(s):
+        sec = int(s)
+        return f'<sec>{sec}</sec><nanosec>{int(round((s - sec) * 1e9))}</nanosec>'
+
+    path.write_text(f'''<?xml version="1.0" encoding="UTF-8"?>
+<dds xmlns="http://www.eprosima.com">
+  <profiles>
+    <participant profile_name="pfr_test_lease" is_default_profile="true">
+      <rtps>
+        <builtin>
+          <discovery_config>
+            <leaseDuration>{duration(lease_s)}</leaseDuration>
+            <leaseAnnouncement>{duration(lease_s / 4)}</leaseAnnouncement>
+          </discovery_config>
+        </builtin>
+      </rtps>
+    </participant>
+  </profiles>
+</dds>
+''')
+    return str(path)
 
 
 def _bag_topics(path):
@@ -255,14 +288,24 @@ def _has_watchdog():
     return any(p.name == 'lockstep_watchdog_s' for p in RUN_SPECS)
 
 
-# A short cut, and one longer than Fast DDS's default 20 s participant lease, after which
-# the hosts have dropped each other and must discover each other again (the plant keeps
-# stepping at safe_voltage all along: 100 steps a second, so the long run is longer: 7
-# cycles leave ~50 s of safe steps after the cut; with 4, 26 s, one CI run here ended
-# at safe_voltage before the rediscovered controller drove again).
-@pytest.mark.parametrize('cut_s,cycles', [(0.0, 1), (25.0, 7)], ids=['short', 'past_lease'])
+# A short cut (Fast DDS's default participant lease, 20 s), and one longer than the
+# participants' lease, after which the hosts have dropped each other and must discover
+# each other again. That one shortens the lease to PAST_LEASE_S (an XML profile on both
+# hosts, as a user would set it): a 20 s lease made it a 25 s cut, 70 s of the suite.
+# The runner reports when B's controller left A's graph, which shows the lease ran out.
+# The plant keeps stepping at safe_voltage all along, 100 steps a second: the steps
+# after the cut must outlast the cut and the rediscovery (4 cycles leave ~30 s, ~23 s
+# after the restore; drives came back 1.1-3.1 s after it; with 5 s left, one CI run
+# here ended at safe_voltage before the rediscovered controller drove again).
+PAST_LEASE_S = 4.0
+
+
+@pytest.mark.alone          # the fault's wall-time delay after the cut is bounded
+@pytest.mark.parametrize('cut_s,cycles,lease_s', [(0.0, 1, None), (2 * PAST_LEASE_S, 4,
+                                                                   PAST_LEASE_S)],
+                         ids=['short', 'past_lease'])
 def test_cut_link_trips_the_watchdog_and_the_run_resumes(ros_isolation, tmp_path, cut_s,
-                                                         cycles):
+                                                         cycles, lease_s):
     if not _has_watchdog():
         pytest.skip('plant_simulator has no lockstep_watchdog_s')
     steps = int(round(cycles / F * RATE))
@@ -275,7 +318,7 @@ def test_cut_link_trips_the_watchdog_and_the_run_resumes(ros_isolation, tmp_path
         # peer, the multicast-free setup of docs/multihost.md.
         run = _Run(a, b, params, ros_isolation, tmp_path, steps * DT_NS,
                    timeout=120.0 + 2 * cut_s, marks_ns=[cut_k * DT_NS], static_peers=True,
-                   discovery_range='LOCALHOST')
+                   discovery_range='LOCALHOST', lease_s=lease_s)
         run.expect('started', 90.0)
         run.expect('mark', 60.0)
         b.cut()                          # host B (the controller) leaves the network
@@ -298,6 +341,13 @@ def test_cut_link_trips_the_watchdog_and_the_run_resumes(ros_isolation, tmp_path
     # ...and comes within it plus the plant's 10 ms poll, with room for a loaded machine.
     assert link_to_fault < WATCHDOG_S + 1.0, link_to_fault
     assert done['ok']
+    # Past the lease, A had dropped B's participant (its controller's publisher left the
+    # graph) before the link came back; a short cut leaves it in the graph.
+    lost = run.seen.get('lost')
+    if lease_s is not None:
+        assert lost is not None and lost['wall'] < t_restore, (lost, t_restore - t_cut)
+    else:
+        assert lost is None, lost
 
     meas, diags = _bag_topics(run.bag)
     # The voltage the stack saw stays in the amplifier's window (Section 3.6) throughout.
@@ -353,7 +403,7 @@ def _runner(spec_path):
     recorder = None
     # The node processes run on both hosts; the Graph only names them for the waits.
     graph = Graph(spec['params'], processes=True)
-    state = {'fault_ns': None, 'safe': False, 'recovered': False, 'seen': 0}
+    state = {'fault_ns': None, 'safe': False, 'recovered': False, 'seen': 0, 'lost': False}
     try:
         collector = Collector(client, '', ('measurement',))
 
@@ -392,6 +442,11 @@ def _runner(spec_path):
         def watch():
             while marks and collector.last_stamp_ns >= marks[0]:
                 say('mark', t_ns=marks.pop(0))
+            if state['fault_ns'] is not None and not state['recovered'] \
+                    and not state['lost'] and client.node.count_publishers('drive') == 0:
+                # B's participant is gone from A's graph: its lease ran out.
+                state['lost'] = True
+                say('lost')
             if state['fault_ns'] is not None and not state['safe']:
                 for m in msgs[state['seen']:]:
                     t = m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec
