@@ -25,6 +25,12 @@ from piezo_flapper_ros.bridge import protocol as P
 from piezo_flapper_ros.bridge.target import TargetConfig, TargetEmulator
 from piezo_flapper_ros.nodes.hardware_bridge import AoCheck
 
+# The emulator's tick and watchdog run on the wall clock (one test also runs the SCHED_FIFO
+# loop of test_hardware_bridge.py): none of the suite's own tests beside them. Beside a
+# second worker, the target's watchdog once dropped the AO to 0 V in the slew test and
+# commands were still in flight at the end of the third-socket test.
+pytestmark = pytest.mark.alone
+
 KEY = P.LinkKey.generate()
 WRONG = P.LinkKey.generate()        # what an attacker without the key signs with
 ADDR = ('127.0.0.1', 40001)
@@ -466,7 +472,6 @@ def _graph_helpers():
     return hb
 
 
-@pytest.mark.alone          # the SCHED_FIFO loop of test_hardware_bridge.py
 def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(tmp_path):
     """Bridge + emulator processes; an attacker socket forges, in version 1 and 2.
 

@@ -24,6 +24,11 @@ F = 10.0           # Hz, Table 16's fastest point
 STROKE = thesis.CLOSED_LOOP_STROKE_M
 
 
+# Re-send after 5 s, the watchdog at 5 times that as plant_simulator's defaults: for
+# tests that count re-sends or the refusals of re-sent steps.
+_SLOW_RESEND = {'lockstep_timeout_s': 5.0, 'lockstep_watchdog_s': 25.0}
+
+
 def _params(cycles, f=F, **over):
     node_params = {
         'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
@@ -345,7 +350,11 @@ def test_pi_mode_counts_the_unused_feedforward_without_refusing_it():
     # feedforward_unused, never as a refused stamp (which warns every 5 s).
     cycles = 1
     client = Client()
-    graph = Graph(_params(cycles, pi_controller={'mode': 'pi'}), processes=False)
+    # The plant re-sends a step after 5 s without its drive, not the default 1 s: a
+    # re-sent step is refused as not after the last (rightly), and beside a second test
+    # worker one of these runs had 15 such 1 s waits.
+    graph = Graph(_params(cycles, pi_controller={'mode': 'pi'},
+                          plant_simulator=_SLOW_RESEND), processes=False)
     try:
         graph.start()
         collector = Collector(client, '', ('measurement', 'drive'))
@@ -374,7 +383,9 @@ def test_second_actuator_started_later_leaves_the_first_alone():
     # newcomer's clock, seconds behind their own samples, and refused those as stamped in
     # the future. 1 kHz and feedforward mode (no PI: stable at that rate) keep the first
     # actuator's run 3 s of plant time long at little CPU; the second starts once the
-    # first is more than MAX_FUTURE_NS (1 s) into its run.
+    # first is more than MAX_FUTURE_NS (1 s) into its run. The plants re-send a step
+    # after 5 s without its drive, not 1 s: the count of re-sends below is the loop's
+    # pace, and beside a second test worker one step once took just over 1 s.
     from piezo_flapper_ros.nodes.common import MAX_FUTURE_NS
     rate, f, cycles1, cycles2 = 1000.0, 1.0, 3, 1
     dt_ns = int(round(1e9 / rate))
@@ -383,7 +394,7 @@ def test_second_actuator_started_later_leaves_the_first_alone():
         return graph_parameters({
             'reference_generator': {'amplitude': amplitude, 'offset': amplitude,
                                     'frequency_hz': f, 'cycles': cycles},
-            'plant_simulator': {'duration_s': cycles / f},
+            'plant_simulator': {'duration_s': cycles / f, **_SLOW_RESEND},
             'pi_controller': {'mode': 'feedforward'},
             'hysteresis_analyzer': {'period_s': 1.0 / f}}, rate)
 
