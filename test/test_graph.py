@@ -24,6 +24,11 @@ F = 10.0           # Hz, Table 16's fastest point
 STROKE = thesis.CLOSED_LOOP_STROKE_M
 
 
+# Re-send after 5 s, the watchdog at 5 times that as plant_simulator's defaults: for
+# tests that count re-sends or the refusals of re-sent steps.
+_SLOW_RESEND = {'lockstep_timeout_s': 5.0, 'lockstep_watchdog_s': 25.0}
+
+
 def _params(cycles, f=F, **over):
     node_params = {
         'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
@@ -101,11 +106,19 @@ def _hysteresis(collector):
 # plant reads 3.07 % (3 cycles, binned): the bare-APA compensator's residual on the mounted
 # stack (docs/campaign.md section 0). The bound says the loop is that loop, not a worse one.
 TABLE16_10HZ_BOUND = 1.5 * thesis.SPEC_HYSTERESIS_PERCENT
+# The composed 3-cycle run of the default graph: the Table 16 test's and the live-ki
+# test's baseline (one run, shared: a lockstep run does not depend on when it runs).
+BASE_CYCLES = 3
 
 
-def test_composed_closed_loop_table16_point_equals_core_run():
-    cycles = 3
-    col = _run(_params(cycles), cycles=cycles)
+@pytest.fixture(scope='module')
+def base_run(module_ros_isolation):
+    return _run(_params(BASE_CYCLES), cycles=BASE_CYCLES)
+
+
+def test_composed_closed_loop_table16_point_equals_core_run(base_run):
+    cycles = BASE_CYCLES
+    col = base_run
     hys = _hysteresis(col)
     assert len(hys) == cycles
     assert inner_mean(hys) <= TABLE16_10HZ_BOUND
@@ -233,8 +246,8 @@ def test_processes_give_bit_identical_results_to_composed():
     assert _hysteresis(composed) == _hysteresis(separate)
 
 
-def test_live_ki_change_takes_effect_without_a_bump():
-    cycles = 3
+def test_live_ki_change_takes_effect_without_a_bump(base_run):
+    cycles = BASE_CYCLES
     new_ki = 2.0e9
     events = []
 
@@ -249,7 +262,6 @@ def test_live_ki_change_takes_effect_without_a_bump():
         assert client.spin_until(lambda: collector.last_stamp_ns >= half, 120.0)
         assert client.set_parameters('/pi_controller', {'ki': new_ki}) == [(True, '')]
 
-    base_run = _run(_params(cycles), cycles=cycles)
     changed = _run(_params(cycles), cycles=cycles, during=change_mid_run)
     drive, baseline = _common(_drives(changed), _drives(base_run),
                               int(round(cycles / F * RATE)))
@@ -341,7 +353,11 @@ def test_pi_mode_counts_the_unused_feedforward_without_refusing_it():
     # feedforward_unused, never as a refused stamp (which warns every 5 s).
     cycles = 1
     client = Client()
-    graph = Graph(_params(cycles, pi_controller={'mode': 'pi'}), processes=False)
+    # The plant re-sends a step after 5 s without its drive, not the default 1 s: a
+    # re-sent step is refused as not after the last (rightly), and beside a second test
+    # worker one of these runs had 15 such 1 s waits.
+    graph = Graph(_params(cycles, pi_controller={'mode': 'pi'},
+                          plant_simulator=_SLOW_RESEND), processes=False)
     try:
         graph.start()
         collector = Collector(client, '', ('measurement', 'drive'))
@@ -370,7 +386,9 @@ def test_second_actuator_started_later_leaves_the_first_alone():
     # newcomer's clock, seconds behind their own samples, and refused those as stamped in
     # the future. 1 kHz and feedforward mode (no PI: stable at that rate) keep the first
     # actuator's run 3 s of plant time long at little CPU; the second starts once the
-    # first is more than MAX_FUTURE_NS (1 s) into its run.
+    # first is more than MAX_FUTURE_NS (1 s) into its run. The plants re-send a step
+    # after 5 s without its drive, not 1 s: the count of re-sends below is the loop's
+    # pace, and beside a second test worker one step once took just over 1 s.
     from piezo_flapper_ros.nodes.common import MAX_FUTURE_NS
     rate, f, cycles1, cycles2 = 1000.0, 1.0, 3, 1
     dt_ns = int(round(1e9 / rate))
@@ -379,7 +397,7 @@ def test_second_actuator_started_later_leaves_the_first_alone():
         return graph_parameters({
             'reference_generator': {'amplitude': amplitude, 'offset': amplitude,
                                     'frequency_hz': f, 'cycles': cycles},
-            'plant_simulator': {'duration_s': cycles / f},
+            'plant_simulator': {'duration_s': cycles / f, **_SLOW_RESEND},
             'pi_controller': {'mode': 'feedforward'},
             'hysteresis_analyzer': {'period_s': 1.0 / f}}, rate)
 
