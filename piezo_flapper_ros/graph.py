@@ -19,7 +19,6 @@ import rclpy
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 import yaml
 
@@ -319,9 +318,9 @@ class Client:
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=_domain_id())
         self.node = rclpy.create_node(name, context=self.ctx)
-        # Control plane only: spun in short bursts by spin_until, where the
-        # SingleThreadedExecutor's spin_once is the dependable one.
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        # Spun in short bursts by spin_until; it also takes every message the runner
+        # collects or records, so it is the nodes' executor (make_executor).
+        self.executor = make_executor(self.ctx)
         self.executor.add_node(self.node)
         self._clients = {}
 

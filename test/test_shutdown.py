@@ -32,14 +32,14 @@ def _script(body, timeout=60.0):
         import os, signal, threading, time
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
+        from piezo_flapper_ros.nodes.common import make_executor
         from rclpy.signals import SignalHandlerOptions
         from piezo_flapper_ros.nodes.shutdown import ShutdownSignals
         signals = ShutdownSignals()
         ctx = Context()
         rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
         node = rclpy.create_node('shutdown_probe', context=ctx)
-        executor = SingleThreadedExecutor(context=ctx)
+        executor = make_executor(ctx)
         executor.add_node(node)
     ''') + textwrap.dedent(body)
     return subprocess.run([sys.executable, '-c', code], env=_env(), capture_output=True,

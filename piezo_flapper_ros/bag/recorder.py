@@ -165,8 +165,8 @@ def snapshot_parameters(source, node_names=(), timeout=5.0, skip_missing=False):
 
 
 def _spin_node_until(node, predicate, timeout):
-    from rclpy.executors import SingleThreadedExecutor
-    executor = SingleThreadedExecutor(context=node.context)
+    from ..nodes.common import make_executor
+    executor = make_executor(node.context)
     executor.add_node(node)
     try:
         deadline = time.monotonic() + timeout

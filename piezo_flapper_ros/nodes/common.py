@@ -35,9 +35,9 @@ LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10000,
 def lockstep_publisher(node, msg_type, topic):
     """Create a reliable publisher without the default QoS-event handlers.
 
-    Each event handler is one more entity the SingleThreadedExecutor re-adds to its wait
-    set on every wake-up; on the lockstep path that costs more than the message itself
-    (docs/performance.md).
+    Each event handler is one more entity (and one more check) in every wake-up of the
+    executor; on the lockstep path SingleThreadedExecutor paid more for it than for the
+    message itself (docs/performance.md).
     """
     return node.create_publisher(msg_type, topic, LOCKSTEP_QOS,
                                  event_callbacks=PublisherEventCallbacks(
@@ -263,24 +263,28 @@ def run_origin_ns(msg, t_ns, sim_time):
 
 
 def make_executor(context=None):
-    """Return the executor nodes spin in: SingleThreadedExecutor unless PFR_EXECUTOR=events.
+    """Return the executor nodes spin in, chosen by PFR_EXECUTOR (default lean).
 
-    EventsExecutor (rclpy.experimental, new in Kilted) moves topics faster, but with
-    rclpy 9.1.2 here the parameter services of a node spun by it stopped answering after
-    the first call (docs/performance.md), and live tuning over those services is a
-    requirement; it stays available for topic-only benchmarks. Never
+    lean: ros/executor.py's LeanExecutor (wait set gathered once, subscriptions before
+    timers; docs/performance.md). single: rclpy's SingleThreadedExecutor, kept for
+    comparison. events: rclpy.experimental.EventsExecutor, topic-only benchmarks: with
+    rclpy 9.1.2 a node it spins does not answer its parameter services. Never
     MultiThreadedExecutor: it stalls on this kind of machine
     (shared/notes/rclpy-performance.md).
     """
     import os
-    if os.environ.get('PFR_EXECUTOR', 'single') == 'events':
+    choice = os.environ.get('PFR_EXECUTOR', 'lean')
+    if choice == 'events':
         try:
             from rclpy.experimental import EventsExecutor
             return EventsExecutor(context=context)
         except ImportError:
             pass
-    from rclpy.executors import SingleThreadedExecutor
-    return SingleThreadedExecutor(context=context)
+    if choice == 'single':
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(context=context)
+    from ..ros.executor import LeanExecutor
+    return LeanExecutor(context=context)
 
 
 def run_node(node_cls, args=None):

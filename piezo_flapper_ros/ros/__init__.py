@@ -1,0 +1,1 @@
+"""Adapters between the package and rclpy (the executor nodes spin in)."""
