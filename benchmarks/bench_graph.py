@@ -1,22 +1,38 @@
-"""Lockstep closed-loop steps per second, composed and multi-process, next to a ping-pong.
+"""Lockstep steps per second, each executor, next to the bare wait-set ping-pong, one run.
 
-    python benchmarks/bench_graph.py [--steps 3000] [--pings 3000]
+    python benchmarks/bench_graph.py [--steps 3000] [--pings 3000] [--json out.json]
 
-A lockstep step needs two hops (plant → controller → plant), so the goal is at least half
-the ping-pong round-trip rate measured in the same run with the same executor and message
-type (sensor_msgs/JointState, reliable). Prints a table and the ratios; not a test.
+Measured in one run, sensor_msgs/JointState, reliable (the lockstep QoS):
+
+- the anchor: a bare loop over an rclpy wait set built once (the subscriptions re-added
+  at each wake-up, take_message, the callback), ping-pong between two nodes in one
+  process (one loop) and in two processes;
+- the same ping-pong spun by the package's executor (LeanExecutor, ros/executor.py) and
+  by rclpy's SingleThreadedExecutor;
+- the five-node lockstep loop (PI + compensator, 10 kHz), composed and as five processes,
+  with each executor, and with the recorder of an experiment (a BagRecorder on its own
+  node, context and thread, as experiment.run does) beside the composed and process loops.
+
+A lockstep step needs two hops (plant -> controller -> plant): the goals (issue 20) are
+the composed loop >= 0.5 of the 1-process bare ping-pong, the process loop >= 0.5 of
+the 2-process bare ping-pong, and the loop with its recorder >= 0.8 of the loop without.
+Prints a table and the ratios; not a test. ~2-3 minutes on an idle 2-core host.
 """
 
 import argparse
+import contextlib
+import json
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from sensor_msgs.msg import JointState
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -27,6 +43,51 @@ from piezo_flapper_ros.graph import (Client, Collector, Graph, graph_parameters,
 from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,  # noqa: E402
                                             lockstep_subscription, make_executor)
 
+EXECUTORS = ('lean', 'single')
+
+
+@contextlib.contextmanager
+def executor_choice(name):
+    """PFR_EXECUTOR=name for make_executor here and in the node processes started."""
+    old = os.environ.get('PFR_EXECUTOR')
+    os.environ['PFR_EXECUTOR'] = name
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop('PFR_EXECUTOR', None)
+        else:
+            os.environ['PFR_EXECUTOR'] = old
+
+
+class BareLoop:
+    """The anchor: one rclpy wait set built once over `subs`; re-add, wait, take, call."""
+
+    def __init__(self, ctx, subs):
+        self.subs = list(subs)
+        self._stack = contextlib.ExitStack()
+        self._stack.enter_context(ctx.handle)
+        for s in self.subs:
+            self._stack.enter_context(s.handle)
+        self.ws = _rclpy.WaitSet(len(self.subs), 0, 0, 0, 0, 0, ctx.handle)
+        self.by_pointer = {s.handle.pointer: s for s in self.subs}
+
+    def spin_once(self, timeout_sec=1.0):
+        ws = self.ws
+        ws.clear_entities()
+        for s in self.subs:
+            ws.add_subscription(s.handle)
+        ws.wait(int(timeout_sec * 1e9))
+        for p in ws.get_ready_entities('subscription'):
+            s = self.by_pointer[p]
+            got = s.handle.take_message(s.msg_type, s.raw)
+            if got is not None:
+                s.callback(got[0])
+
+    def close(self):
+        self.ws.destroy_when_not_in_use()
+        self._stack.close()
+
 
 def _echo_node(ctx):
     node = rclpy.create_node('bench_echo', context=ctx)
@@ -35,42 +96,48 @@ def _echo_node(ctx):
     return node
 
 
-def echo_main():
-    """Run the echo side of the ping-pong in its own process."""
+def echo_main(bare):
+    """Run the echo side of the ping-pong in its own process (until SIGTERM)."""
     rclpy.init()
     node = _echo_node(None)
-    ex = make_executor()
-    ex.add_node(node)
     try:
-        ex.spin()
+        if bare:
+            loop = BareLoop(rclpy.get_default_context(), node.subscriptions)
+            while rclpy.ok():
+                loop.spin_once()
+        else:
+            ex = make_executor()
+            ex.add_node(node)
+            ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass        # proc.terminate(): rclpy's SIGTERM handler shuts the context down
     finally:
         rclpy.try_shutdown()
 
 
-def ping_pong(n, separate):
-    """Round trips per second between two nodes (one process, or two)."""
+def ping_pong(n, separate, kind):
+    """Round trips per second between two nodes (one process, or two); kind bare/lean/single."""
     ctx = Context()
     rclpy.init(context=ctx)
     node = rclpy.create_node('bench_ping', context=ctx)
     pub = lockstep_publisher(node, JointState, 'ping')
     got = []
     lockstep_subscription(node, JointState, 'pong', lambda m: got.append(1))
-    ex = make_executor(ctx)
-    ex.add_node(node)
-    proc = thread = None
+    proc = echo = None
     if separate:
-        proc = subprocess.Popen([sys.executable, __file__, '--echo'],
-                                env=dict(os.environ, PYTHONPATH=ROOT))
+        cmd = [sys.executable, __file__, '--echo'] + (['--bare'] if kind == 'bare' else [])
+        proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONPATH=ROOT))
     else:
-        ctx2 = Context()
-        rclpy.init(context=ctx2)
-        echo = _echo_node(ctx2)
-        ex2 = make_executor(ctx2)
-        ex2.add_node(echo)
-        thread = threading.Thread(target=ex2.spin, daemon=True)
-        thread.start()
+        # Both nodes in one context, spun by one loop (one thread): what composed means.
+        echo = _echo_node(ctx)
+    if kind == 'bare':
+        ex = BareLoop(ctx, [*node.subscriptions, *(echo.subscriptions if echo else ())])
+    else:
+        with executor_choice(kind):
+            ex = make_executor(ctx)
+        ex.add_node(node)
+        if echo:
+            ex.add_node(echo)
     try:
         deadline = time.monotonic() + 30
         while pub.get_subscription_count() < 1 or node.count_publishers('pong') < 1:
@@ -92,56 +159,124 @@ def ping_pong(n, separate):
         if proc:
             proc.terminate()
             proc.wait(10)
+        if kind == 'bare':
+            ex.close()
         else:
-            ex2.shutdown()
-            rclpy.try_shutdown(context=ctx2)
+            ex.shutdown()
         rclpy.try_shutdown(context=ctx)
 
 
-def lockstep(steps, processes, rate=10000.0):
-    """Closed-loop lockstep steps per second of the five-node graph (PI + compensator)."""
+def lockstep(steps, processes, kind, record=False):
+    """Closed-loop lockstep steps per second of the five-node graph (PI + compensator).
+
+    record=True: with the recorder of an experiment (experiment.run's arrangement).
+    """
     f = 10.0
-    params = graph_parameters({
-        'reference_generator': {'frequency_hz': f, 'cycles': 1000},
-        'hysteresis_analyzer': {'period_s': 1.0 / f}}, rate)
-    client = Client('bench_runner')
-    graph = Graph(params, processes=processes)
+    with executor_choice(kind):
+        params = graph_parameters({
+            'reference_generator': {'frequency_hz': f, 'cycles': 1000},
+            'hysteresis_analyzer': {'period_s': 1.0 / f}}, 10000.0,
+            listeners=2 if record else 1, reference_listeners=1 if record else 0)
+        client = Client('bench_runner')
+        graph = Graph(params, processes=processes)
+        rec = Client('bench_recorder') if record else None
+        tmp = tempfile.TemporaryDirectory(prefix='pfr_bench_graph_')
+        recorder = thread = None
+        try:
+            graph.start()
+            col = Collector(client, '', ('measurement',))
+            client.wait_for_graph(graph, 60.0)
+            if record:
+                from piezo_flapper_ros.bag.recorder import BagRecorder
+                recorder = BagRecorder(rec.node, os.path.join(tmp.name, 'bag'),
+                                       run_info={'bench': 'bench_graph'}, parameters={})
+                thread = threading.Thread(target=_spin_quietly, args=(rec.executor,),
+                                          daemon=True)
+                thread.start()
+                if not client.spin_until(lambda: all(s.get_publisher_count() > 0
+                                                     for s in recorder._subs), 30.0):
+                    raise TimeoutError('the recorder did not meet the publishers')
+            t0 = time.perf_counter()
+            run_lockstep(client, graph, steps * 100_000, col, 600.0)
+            return steps / (time.perf_counter() - t0)
+        finally:
+            graph.stop()
+            if rec is not None:
+                rec.executor.shutdown(timeout_sec=5.0)
+                if thread is not None:
+                    thread.join(5.0)
+                if recorder is not None:
+                    recorder.close()
+                rec.close()
+            client.close()
+            tmp.cleanup()
+
+
+def _spin_quietly(executor):
     try:
-        graph.start()
-        col = Collector(client, '', ('measurement',))
-        client.wait_for_graph(graph, 60.0)
-        t0 = time.perf_counter()
-        run_lockstep(client, graph, steps * int(round(1e9 / rate)), col, 600.0)
-        return steps / (time.perf_counter() - t0)
-    finally:
-        graph.stop()
-        client.close()
+        executor.spin()
+    except Exception:   # noqa: BLE001 - shutdown races end the thread quietly
+        pass
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--steps', type=int, default=3000)
     ap.add_argument('--pings', type=int, default=3000)
+    ap.add_argument('--json', default='', help='write the figures here')
     ap.add_argument('--echo', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument('--bare', action='store_true', help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.echo:
-        return echo_main()
+        return echo_main(args.bare)
     os.environ.setdefault('ROS_DOMAIN_ID', '91')
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    executor = os.environ.get('PFR_EXECUTOR', 'single')
-    rows = {
-        'ping-pong, 1 process (rt/s)': ping_pong(args.pings, False),
-        'ping-pong, 2 processes (rt/s)': ping_pong(args.pings, True),
-        'lockstep, 5 nodes composed (steps/s)': lockstep(args.steps, False),
-        'lockstep, 5 processes (steps/s)': lockstep(args.steps, True),
-    }
-    print(f'executor: {executor}; {args.pings} round trips, {args.steps} lockstep steps')
-    for k, v in rows.items():
-        print(f'  {k:40s} {v:9.0f}')
-    r1 = rows['lockstep, 5 nodes composed (steps/s)'] / rows['ping-pong, 1 process (rt/s)']
-    r2 = rows['lockstep, 5 processes (steps/s)'] / rows['ping-pong, 2 processes (rt/s)']
-    print(f'  ratio composed lockstep / 1-process ping-pong   {r1:.2f} (goal >= 0.5)')
-    print(f'  ratio process lockstep / 2-process ping-pong    {r2:.2f} (goal >= 0.5)')
+    rows = {}
+
+    def measure(key, fn, *a):
+        rows[key] = fn(*a)
+        print(f'  {key:48s} {rows[key]:9.0f}', flush=True)
+
+    print(f'{args.pings} round trips, {args.steps} lockstep steps (JointState, reliable)')
+    for kind in ('bare', *EXECUTORS):
+        measure(f'ping-pong {kind}, 1 process (rt/s)', ping_pong, args.pings, False, kind)
+        measure(f'ping-pong {kind}, 2 processes (rt/s)', ping_pong, args.pings, True, kind)
+    for kind in EXECUTORS:
+        measure(f'lockstep {kind}, composed (steps/s)', lockstep, args.steps, False, kind)
+        measure(f'lockstep {kind}, 5 processes (steps/s)', lockstep, args.steps, True, kind)
+    measure('lockstep lean, composed + recorder (steps/s)', lockstep, args.steps, False,
+            'lean', True)
+    measure('lockstep lean, 5 processes + recorder (steps/s)', lockstep, args.steps, True,
+            'lean', True)
+    bare1 = rows['ping-pong bare, 1 process (rt/s)']
+    bare2 = rows['ping-pong bare, 2 processes (rt/s)']
+    ratios = {}
+    for kind in EXECUTORS:
+        ratios[f'{kind} ping-pong / bare, 1 process'] = \
+            rows[f'ping-pong {kind}, 1 process (rt/s)'] / bare1
+        ratios[f'{kind} ping-pong / bare, 2 processes'] = \
+            rows[f'ping-pong {kind}, 2 processes (rt/s)'] / bare2
+        ratios[f'{kind} composed lockstep / bare 1-process (goal >= 0.5)'] = \
+            rows[f'lockstep {kind}, composed (steps/s)'] / bare1
+        ratios[f'{kind} process lockstep / bare 2-process (goal >= 0.5)'] = \
+            rows[f'lockstep {kind}, 5 processes (steps/s)'] / bare2
+    ratios['lean composed + recorder / without (goal >= 0.8)'] = \
+        rows['lockstep lean, composed + recorder (steps/s)'] / \
+        rows['lockstep lean, composed (steps/s)']
+    ratios['lean processes + recorder / without (goal >= 0.8)'] = \
+        rows['lockstep lean, 5 processes + recorder (steps/s)'] / \
+        rows['lockstep lean, 5 processes (steps/s)']
+    ratios['lean / single, composed lockstep'] = \
+        rows['lockstep lean, composed (steps/s)'] / rows['lockstep single, composed (steps/s)']
+    ratios['lean / single, process lockstep'] = \
+        rows['lockstep lean, 5 processes (steps/s)'] / \
+        rows['lockstep single, 5 processes (steps/s)']
+    print('ratios (same run):')
+    for k, v in ratios.items():
+        print(f'  {k:60s} {v:6.2f}')
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump({'rows': rows, 'ratios': ratios}, f, indent=2)
     return 0
 
 

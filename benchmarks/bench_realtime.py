@@ -1,12 +1,20 @@
-"""Timing of the real-time loop on this machine: target emulator + hardware_bridge + graph.
+"""Timing of the real-time loops on this machine, each executor, 500 Hz to 2 kHz, one run.
 
-    python benchmarks/bench_realtime.py [--seconds 5] [--rate 1000] [--analyzer]
-                                        [--rt-priority 20] [--json out.json]
+    python benchmarks/bench_realtime.py [--seconds 3] [--rates 500,1000,2000]
+                                        [--executors lean,single] [--loops bridge,graph]
+                                        [--analyzer] [--rt-priority 20] [--json out.json]
 
-Starts, each as its own process over loopback: the target emulator (bridge.target, with
-per-tick records), hardware_bridge, reference_generator and pi_controller (+ the
-hysteresis_analyzer with --analyzer), runs the Table 16 1 Hz PI point in real time for
-`seconds` and reports, from the emulator's own records (its clock, no clock sync needed):
+Two loops, each with each executor (PFR_EXECUTOR, ros/executor.py) at each rate:
+
+- graph: the five nodes with plant_simulator in real time (time_mode realtime), composed
+  and as processes, the Table 16 1 Hz PI + feedforward point; figures from the plant's
+  own counters: commands in time / control steps (a missed tick counts as not in time;
+  issue 20's goal at 1 kHz: >= 99 %), and in time / judged samples;
+- bridge: the target emulator (bridge.target, with per-tick records), hardware_bridge,
+  reference_generator and pi_controller (+ the hysteresis_analyzer with --analyzer),
+  each its own process over loopback, the Table 16 1 Hz PI point (goals: >= 99.9 % in
+  time at 1 kHz, >= 99 % at 2 kHz), reported from the emulator's own records (its
+  clock, no clock sync needed):
 
 - achieved rate: streamed samples / (last tick time − first tick time), and the tick
   interval percentiles (the emulator's loop jitter);
@@ -18,6 +26,7 @@ hysteresis_analyzer with --analyzer), runs the Table 16 1 Hz PI point in real ti
   diagnostics message.
 
 The machine is shared: run it a few times; each run prints its own figures.
+~3 minutes with the defaults.
 """
 
 import argparse
@@ -99,7 +108,7 @@ def run(seconds, rate, analyzer, tmp):
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
+    from piezo_flapper_ros.nodes.common import make_executor
 
     stats = os.path.join(tmp, 'target_stats.json')
     key_file = os.path.join(tmp, 'bridge.key')      # protocol version 2: a shared key
@@ -138,7 +147,7 @@ def run(seconds, rate, analyzer, tmp):
     ctx = Context()
     rclpy.init(context=ctx, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0')))
     node = rclpy.create_node('bench_realtime', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
+    ex = make_executor(ctx)
     ex.add_node(node)
     last = {}
 
@@ -212,6 +221,71 @@ def run(seconds, rate, analyzer, tmp):
     }
 
 
+def run_graph(seconds, rate, processes):
+    """Run the five nodes in real time (plant_simulator clock); return its counters."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from piezo_flapper_ros.graph import Client, Graph, graph_parameters
+    from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+    stroke = thesis.CLOSED_LOOP_STROKE_M
+    gains = REALTIME_GAINS[500.0 if rate <= 500.0 else 1000.0]
+    params = graph_parameters({
+        'reference_generator': {'kind': 'sine', 'amplitude': stroke / 2,
+                                'offset': stroke / 2, 'frequency_hz': 1.0,
+                                'cycles': int(seconds) + 2},
+        'pi_controller': {'mode': 'pi_feedforward', **gains},
+        'hysteresis_analyzer': {'period_s': 1.0, 'sample_rate_hz': 0.0},
+        # 20 kHz internal steps, as test/test_realtime.py (the integration is on the
+        # loop's critical path; the figure is the same as at 100 kHz).
+        'plant_simulator': {'duration_s': seconds, 'internal_rate_hz': 20000.0},
+    }, rate, 'realtime', listeners=0)
+    client = Client('bench_realtime')
+    graph = Graph(params, processes=processes)
+    last = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name == '/plant_simulator':
+                last.clear()
+                last.update({kv.key: kv.value for kv in st.values})
+
+    interval = sys.getswitchinterval()
+    if not processes:
+        sys.setswitchinterval(1e-4)     # as test_realtime: the runner hands the GIL fast
+    try:
+        graph.start()
+        pids = [p.pid for p in graph.procs.values()] or [os.getpid()]
+        if RT_PRIORITY[0] > 0:
+            for pid in pids:
+                subprocess.run(['chrt', '-a', '-f', '-p', str(RT_PRIORITY[0]), str(pid)],
+                               capture_output=True, timeout=10, check=False)
+        client.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 100)
+        client.wait_for_graph(graph, 60.0)
+        ok = client.set_parameters('/plant_simulator', {'running': True})
+        if not ok[0][0]:
+            raise RuntimeError(f'could not start the plant: {ok[0][1]}')
+        steps = int(round(seconds * rate))
+        cpu0 = {pid: _cpu_s(pid) for pid in pids}
+        w0 = time.monotonic()
+        if not client.spin_until(lambda: int(last.get('steps', -1)) >= steps, seconds + 90):
+            raise RuntimeError(f'run did not finish: {last}')
+        wall = time.monotonic() - w0
+        cpu = sum(_cpu_s(pid) - cpu0[pid] for pid in pids) / wall
+    finally:
+        if not processes and RT_PRIORITY[0] > 0:
+            subprocess.run(['chrt', '-a', '-o', '-p', '0', str(os.getpid())],
+                           capture_output=True, timeout=10, check=False)
+        sys.setswitchinterval(interval)
+        graph.stop()
+        client.close()
+    c = {k: int(last[k]) for k in ('steps', 'samples', 'missed_ticks', 'in_time_commands',
+                                   'late_commands')}
+    return {'loop': 'graph processes' if processes else 'graph composed', 'rate_hz': rate,
+            'in_time_share': c['in_time_commands'] / c['steps'],
+            'in_time_of_judged': c['in_time_commands'] / max(1, c['samples'] - 1),
+            'counts': c, 'latency_p50_s': float(last.get('latency_p50_s', 'nan')),
+            'latency_p99_s': float(last.get('latency_p99_s', 'nan')), 'cpu_cores': cpu}
+
+
 def report(r):
     def row(name, d):
         return (f'| {name} | ' + ' | '.join(f'{d[f"p{q}"] * 1e3:.3f}' for q in QUANTILES)
@@ -230,20 +304,53 @@ def report(r):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--seconds', type=float, default=5.0)
-    ap.add_argument('--rate', type=float, default=1000.0)
+    ap.add_argument('--seconds', type=float, default=3.0)
+    ap.add_argument('--rates', default='500,1000,2000', help='Hz, comma-separated')
+    ap.add_argument('--executors', default='lean,single', help='PFR_EXECUTOR values')
+    ap.add_argument('--loops', default='bridge,graph',
+                    help='bridge (emulator + hardware_bridge), graph (five nodes)')
     ap.add_argument('--analyzer', action='store_true', help='run the hysteresis_analyzer too')
     ap.add_argument('--rt-priority', type=int, default=0,
                     help='run every loop process under SCHED_FIFO at this priority')
+    ap.add_argument('--verbose', action='store_true', help='print each bridge run in full')
     ap.add_argument('--json', default='', help='write the figures here')
     args = ap.parse_args(argv)
     RT_PRIORITY[0] = args.rt_priority
-    with tempfile.TemporaryDirectory(prefix='pfr_bench_rt_') as tmp:
-        r = run(args.seconds, args.rate, args.analyzer, tmp)
-    report(r)
+    rates = [float(x) for x in args.rates.split(',')]
+    loops = args.loops.split(',')
+    results = []
+    print('| loop | executor | rate Hz | in time % | detail |')
+    print('|---|---|---|---|---|')
+    for executor in args.executors.split(','):
+        os.environ['PFR_EXECUTOR'] = executor
+        for rate in rates:
+            if 'bridge' in loops:
+                with tempfile.TemporaryDirectory(prefix='pfr_bench_rt_') as tmp:
+                    r = run(args.seconds, rate, args.analyzer, tmp)
+                r.update(loop='bridge', executor=executor)
+                results.append(r)
+                lat = r['command_latency_s']
+                print(f'| bridge | {executor} | {rate:g} | {100 * r["on_time_share"]:.2f} | '
+                      f'achieved {r["achieved_rate_hz"]:.1f} Hz, latency p50/p99 '
+                      f'{lat["p50"] * 1e3:.2f}/{lat["p99"] * 1e3:.2f} ms, CPU '
+                      f'{sum(r["cpu_share"].values()):.2f} cores |', flush=True)
+                if args.verbose:
+                    report(r)
+            if 'graph' in loops:
+                for processes in (False, True):
+                    r = run_graph(args.seconds, rate, processes)
+                    r['executor'] = executor
+                    results.append(r)
+                    c = r['counts']
+                    print(f'| {r["loop"]} | {executor} | {rate:g} | '
+                          f'{100 * r["in_time_share"]:.2f} | {c["missed_ticks"]} missed '
+                          f'ticks of {c["steps"]}, {100 * r["in_time_of_judged"]:.2f} % of '
+                          f'judged, latency p50/p99 {r["latency_p50_s"] * 1e3:.2f}/'
+                          f'{r["latency_p99_s"] * 1e3:.2f} ms, CPU {r["cpu_cores"]:.2f} '
+                          'cores |', flush=True)
     if args.json:
         with open(args.json, 'w') as f:
-            json.dump(r, f, indent=2)
+            json.dump(results, f, indent=2)
     return 0
 
 

@@ -16,7 +16,7 @@ import rclpy
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 from rclpy.context import Context
-from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.event_handler import EventHandler, SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -65,11 +65,17 @@ def test_pinned_rclpy_and_the_internals_it_uses_exist():
     assert not missing, f'rclpy internals LeanExecutor needs are gone: {missing}'
 
 
-def test_internal_callback_type_attribute_exists(ctx):
+def test_internal_instance_attributes_exist(ctx):
     node = rclpy.create_node('probe', context=ctx)
     sub = node.create_subscription(Float64, 't', lambda m: None, 1)
     assert hasattr(sub, '_callback_type'), \
         'rclpy Subscription._callback_type is gone: LeanExecutor needs it'
+    # Default QoS-event callbacks: the subscription has EventHandler waitables.
+    handlers = [w for w in node.waitables if isinstance(w, EventHandler)]
+    assert handlers
+    for name in ('_EventHandler__event', '_ready_to_take_data'):
+        assert all(hasattr(w, name) for w in handlers), \
+            f'rclpy EventHandler.{name} is gone: LeanExecutor needs it'
     node.destroy_node()
 
 
@@ -364,3 +370,54 @@ def test_context_shutdown_ends_spin(ctx):
     assert ended == [1]
     ex.shutdown()
     node.destroy_node()
+
+
+def test_handles_let_go_when_nobody_spins(ctx):
+    # The executor keeps handles entered between waits; an entity destroyed while no
+    # thread spins must be destroyed at once, not when the executor is collected.
+    node = rclpy.create_node('n', context=ctx)
+    sub = node.create_subscription(Float64, 'z', lambda m: None, 1)
+    ex = LeanExecutor(context=ctx)
+    ex.add_node(node)
+    ex.spin_once(timeout_sec=0.01)
+    assert ex.rebuilds == 1
+    handle = sub.handle
+    node.destroy_subscription(sub)
+    # A destroyed rcl handle reads pointer 0 (one still entered keeps its address).
+    assert handle.pointer == 0
+    ex.shutdown()
+    node.destroy_node()
+
+
+def test_entity_added_from_another_thread_while_spinning(ctx):
+    # Composed graph: the runner's thread adds entities to nodes the executor thread
+    # spins; the spin goes on and serves the new entity.
+    src = rclpy.create_node('src', context=ctx)
+    dst = rclpy.create_node('dst', context=ctx)
+    pub = src.create_publisher(Float64, 'w', 10)
+    ex = LeanExecutor(context=ctx)
+    ex.add_node(src)
+    ex.add_node(dst)
+    errors, got = [], []
+
+    def spin():
+        try:
+            ex.spin()
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+    thread = threading.Thread(target=spin)
+    thread.start()
+    for _ in range(20):
+        # Each wake() from this thread races the spinning thread's next spin_once.
+        node_timer = dst.create_timer(10.0, lambda: None)
+        dst.destroy_timer(node_timer)
+    dst.create_subscription(Float64, 'w', lambda m: got.append(m.data), 10)
+    deadline = time.monotonic() + DEADLINE_S
+    while not got and time.monotonic() < deadline:
+        pub.publish(Float64(data=3.0))
+        time.sleep(0.05)
+    ex.shutdown(timeout_sec=DEADLINE_S)
+    thread.join(DEADLINE_S)
+    assert not errors and got and got[0] == 3.0
+    src.destroy_node()
+    dst.destroy_node()

@@ -317,7 +317,7 @@ def run_node(node_cls, args=None):
     except Exception as e:   # noqa: BLE001 - rcl refused the arguments: one line too
         print(f'{label}: {str(e).splitlines()[0]}', file=sys.stderr)
         sys.exit(2)
-    node = None
+    node = executor = None
     spinning = False
     try:
         with check.constructing():
@@ -345,6 +345,9 @@ def run_node(node_cls, args=None):
             os._exit(2)
         sys.exit(2)
     finally:
+        if executor is not None:
+            # Lets go of the node's handles first (LeanExecutor keeps them entered).
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -24,10 +24,12 @@ binding, the entity handles' take calls and their `__enter__`/`__exit__`, and
 
 import inspect
 import threading
+import time
 
 from rclpy.executors import (ConditionReachedException, Executor,
                              ExternalShutdownException, TimeoutObject)
 from rclpy.exceptions import InvalidHandle, TimerCancelledError
+from rclpy.event_handler import EventHandler
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerGuardCondition
@@ -51,6 +53,8 @@ INTERNALS = (
                             '__enter__', '__exit__')),
     ('rclpy._rclpy.GuardCondition', ('pointer', '__enter__', '__exit__')),
     ('rclpy.subscription.Subscription instance', ('_callback_type',)),
+    ('rclpy.event_handler.EventHandler instance',
+     ('_EventHandler__event', '_ready_to_take_data')),
 )
 
 # At most this many messages are taken from one subscription per wake-up: a queue that
@@ -72,8 +76,9 @@ class _Entities:
         self.clients = []       # (handle, Client)
         self.timers = []        # (handle, Timer)
         self.guards = []        # (handle, GuardCondition or None for the executor's own)
-        self.waitables = []
-        self.by_pointer = {}    # (kind, pointer) -> entity
+        self.waitables = []     # any other Waitable, through the Waitable API
+        self.events = []        # (event handle, EventHandler): QoS events, added directly
+        self.by_pointer = {}    # (kind, pointer) -> (handle, entity)
         self.wait_set = None
 
     def release(self):
@@ -113,12 +118,14 @@ class LeanExecutor(Executor):
     def wake(self):
         """Gather the entities again before the next wait (a node added or removed one)."""
         self._dirty = True
-        guard = self._wake_guard
-        if guard is not None:
+        # Nobody spinning: let go of the handles now, so an entity or node destroyed
+        # next (Client.close, run_node's end) is destroyed at once, not at exit.
+        if self._spinning.acquire(blocking=False):
             try:
-                guard.trigger()
-            except InvalidHandle:
-                pass
+                self._release()
+            finally:
+                self._spinning.release()
+        self._poke()
 
     def add_node(self, node):
         with self._nodes_lock:
@@ -136,16 +143,20 @@ class LeanExecutor(Executor):
             self._nodes.discard(node)
         self.wake()
 
-    def create_task(self, callback, *args, **kwargs):
-        task = Task(callback, args, kwargs, executor=self)
-        with self._lock:
-            self._my_tasks.append(task)
+    def _poke(self):
+        # End the current wait without gathering the entities again.
         guard = self._wake_guard
         if guard is not None:
             try:
                 guard.trigger()
             except InvalidHandle:
                 pass
+
+    def create_task(self, callback, *args, **kwargs):
+        task = Task(callback, args, kwargs, executor=self)
+        with self._lock:
+            self._my_tasks.append(task)
+        self._poke()
         return task
 
     def shutdown(self, timeout_sec=None):
@@ -175,6 +186,8 @@ class LeanExecutor(Executor):
         return got
 
     def __del__(self):
+        if getattr(self, '_entities', None) is not None:
+            self._release()
         guard = getattr(self, '_signal_guard', None)
         if guard is not None:
             guard.destroy()
@@ -193,15 +206,28 @@ class LeanExecutor(Executor):
         self._spin_once_impl(timeout_sec, future.done)
 
     def spin_once_until_future_complete(self, future, timeout_sec=None):
-        future.add_done_callback(lambda x: self.wake())
+        future.add_done_callback(lambda x: self._poke())
         self._spin_once_until_future_complete(future, timeout_sec)
+
+    def spin_until_future_complete(self, future, timeout_sec=None):
+        """Spin until `future` is done or `timeout_sec` has passed (None: no limit)."""
+        future.add_done_callback(lambda x: self._poke())
+        end = None if timeout_sec is None or timeout_sec < 0 else \
+            time.monotonic() + timeout_sec
+        while (self._context.ok() and not future.done() and not future.cancelled()
+               and not self._is_shutdown):
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                return
+            self._spin_once_impl(left, future.done)
 
     def _spin_once_impl(self, timeout_sec=None, condition=None):
         if isinstance(timeout_sec, TimeoutObject):
             timeout_sec = timeout_sec.timeout
         timeout_ns = timeout_sec_to_nsec(timeout_sec)
-        if not self._spinning.acquire(blocking=False):
-            raise RuntimeError('LeanExecutor spun from two threads at once')
+        # Blocking: wake() from another thread holds it for a moment (and a second
+        # spinning thread waits its turn).
+        self._spinning.acquire()
         self._spinner = threading.get_ident()
         try:
             self._spin_once_locked(timeout_ns, condition)
@@ -214,8 +240,8 @@ class LeanExecutor(Executor):
             self._spinning.release()
 
     def _spin_once_locked(self, timeout_ns, condition):
-        clock = self._clock
-        deadline = None if timeout_ns < 0 else clock.now().nanoseconds + timeout_ns
+        now = time.monotonic_ns
+        deadline = None if timeout_ns < 0 else now() + timeout_ns
         while not self._is_shutdown:
             if condition is not None and condition():
                 return
@@ -225,10 +251,10 @@ class LeanExecutor(Executor):
                 self._rebuild()
             left = -1
             if deadline is not None:
-                left = max(0, deadline - clock.now().nanoseconds)
+                left = max(0, deadline - now())
             if self._wait_and_run(left):
                 return
-            if deadline is not None and clock.now().nanoseconds >= deadline:
+            if deadline is not None and now() >= deadline:
                 return
 
     def _release(self):
@@ -258,34 +284,42 @@ class LeanExecutor(Executor):
                 h = enter(sub)
                 if h is not None:
                     ents.subs.append((h, sub))
-                    ents.by_pointer['subscription', h.pointer] = sub
+                    ents.by_pointer['subscription', h.pointer] = (h, sub)
             for srv in node.services:
                 h = enter(srv)
                 if h is not None:
                     ents.services.append((h, srv))
-                    ents.by_pointer['service', h.pointer] = srv
+                    ents.by_pointer['service', h.pointer] = (h, srv)
             for cli in node.clients:
                 h = enter(cli)
                 if h is not None:
                     ents.clients.append((h, cli))
-                    ents.by_pointer['client', h.pointer] = cli
+                    ents.by_pointer['client', h.pointer] = (h, cli)
             for tmr in node.timers:
                 h = enter(tmr)
                 if h is not None:
                     ents.timers.append((h, tmr))
-                    ents.by_pointer['timer', h.pointer] = tmr
+                    ents.by_pointer['timer', h.pointer] = (h, tmr)
             for gc in node.guards:
                 h = enter(gc)
                 if h is not None:
                     ents.guards.append((h, gc))
-                    ents.by_pointer['guard_condition', h.pointer] = gc
+                    ents.by_pointer['guard_condition', h.pointer] = (h, gc)
             for w in node.waitables:
                 try:
                     w.__enter__()
                 except InvalidHandle:
                     continue
                 ents.entered.append(w)
-                ents.waitables.append(w)
+                # Every publisher and subscription with default QoS-event callbacks has
+                # EventHandlers (28 in the composed graph): their Waitable methods cost
+                # more per wake-up than the events' own handles, added directly here.
+                event = getattr(w, '_EventHandler__event', None) \
+                    if isinstance(w, EventHandler) else None
+                if event is not None:
+                    ents.events.append((event, w))
+                else:
+                    ents.waitables.append(w)
         for gc in (self._wake_guard, self._signal_guard):
             if gc is not None:
                 h = enter(gc)
@@ -295,7 +329,7 @@ class LeanExecutor(Executor):
         ctx.__enter__()
         ents.entered.append(ctx)
         n = [len(ents.subs), len(ents.guards), len(ents.timers), len(ents.clients),
-             len(ents.services), 0]
+             len(ents.services), len(ents.events)]
         for w in ents.waitables:
             k = w.get_num_entities()
             n[5] += k.num_events
@@ -321,6 +355,7 @@ class LeanExecutor(Executor):
             ws.add_timer(h)
         for h, _ in ents.guards:
             ws.add_guard_condition(h)
+        event_index = [ws.add_event(h) for h, _ in ents.events]
         for w in ents.waitables:
             w.add_to_wait_set(ws)
         if not self._context.ok():
@@ -339,38 +374,44 @@ class LeanExecutor(Executor):
         by = ents.by_pointer
         ran = False
         for p in ws.get_ready_entities('subscription'):
-            sub = by.get(('subscription', p))
-            if sub is not None:
-                ran = self._take_all(sub) or ran
+            got = by.get(('subscription', p))
+            if got is not None:
+                ran = self._take_all(*got) or ran
         for p in ws.get_ready_entities('service'):
-            srv = by.get(('service', p))
-            if srv is not None:
-                ran = self._serve(srv) or ran
+            got = by.get(('service', p))
+            if got is not None:
+                ran = self._serve(*got) or ran
         for p in ws.get_ready_entities('client'):
-            cli = by.get(('client', p))
-            if cli is not None:
-                ran = self._take_response(cli) or ran
+            got = by.get(('client', p))
+            if got is not None:
+                ran = self._take_response(*got) or ran
+        for k, (_, w) in zip(event_index, ents.events):
+            if ws.is_ready('event', k):
+                w._ready_to_take_data = True
+                self._run_waitable(w)
+                ran = True
         for w in ents.waitables:
             if w.is_ready(ws):
                 self._run_waitable(w)
                 ran = True
         for p in ws.get_ready_entities('guard_condition'):
-            gc = by.get(('guard_condition', p))
-            if gc is not None:
+            got = by.get(('guard_condition', p))
+            if got is not None:
                 # A node's guard (ShutdownSignals' among them) counts as work: spin_once
                 # returns so its caller can look at what the guard signalled.
                 ran = True
+                gc = got[1]
                 if gc.callback:
                     self._result(gc.callback())
         for p in ws.get_ready_entities('timer'):
-            tmr = by.get(('timer', p))
-            if tmr is not None:
-                ran = self._call_timer(tmr) or ran
+            got = by.get(('timer', p))
+            if got is not None:
+                ran = self._call_timer(*got) or ran
         return self._run_tasks() or ran
 
     # -- one entity each ----------------------------------------------------------------
-    def _take_all(self, sub):
-        handle, raw, ran = sub.handle, sub.raw, False
+    def _take_all(self, handle, sub):
+        raw, ran = sub.raw, False
         with_info = sub._callback_type is not Subscription.CallbackType.MessageOnly
         for _ in range(MAX_TAKES_PER_WAKE):
             try:
@@ -383,9 +424,9 @@ class LeanExecutor(Executor):
             self._result(sub.callback(*got) if with_info else sub.callback(got[0]))
         return ran
 
-    def _serve(self, srv):
+    def _serve(self, handle, srv):
         try:
-            request, header = srv.handle.service_take_request(srv.srv_type.Request)
+            request, header = handle.service_take_request(srv.srv_type.Request)
         except InvalidHandle:
             return False
         if header is None:
@@ -399,9 +440,9 @@ class LeanExecutor(Executor):
             srv.send_response(response, header)
         return True
 
-    def _take_response(self, cli):
+    def _take_response(self, handle, cli):
         try:
-            header, response = cli.handle.take_response(cli.srv_type.Response)
+            header, response = handle.take_response(cli.srv_type.Response)
         except InvalidHandle:
             return False
         if header is None:
@@ -413,8 +454,7 @@ class LeanExecutor(Executor):
         future.set_result(response)
         return True
 
-    def _call_timer(self, tmr):
-        handle = tmr.handle
+    def _call_timer(self, handle, tmr):
         try:
             # rcl may report a cancelled timer as ready (the check rclpy makes too).
             if not handle.is_timer_ready():
