@@ -1,6 +1,7 @@
 """Lockstep steps per second, each executor, next to the bare wait-set ping-pong, one run.
 
-    python benchmarks/bench_graph.py [--steps 3000] [--pings 3000] [--json out.json]
+    python benchmarks/bench_graph.py [--steps 3000] [--pings 3000] [--rounds 3]
+                                     [--json out.json]
 
 Measured in one run, sensor_msgs/JointState, reliable (the lockstep QoS):
 
@@ -16,7 +17,9 @@ Measured in one run, sensor_msgs/JointState, reliable (the lockstep QoS):
 A lockstep step needs two hops (plant -> controller -> plant): the goals (issue 20) are
 the composed loop >= 0.5 of the 1-process bare ping-pong, the process loop >= 0.5 of
 the 2-process bare ping-pong, and the loop with its recorder >= 0.8 of the loop without.
-Prints a table and the ratios; not a test. ~2-3 minutes on an idle 2-core host.
+Each figure is the best of a few interleaved rounds (the host is shared; the other
+tenants' load comes and goes), and the CPU each costs is printed with the goals restated
+in CPU. Prints a table and the ratios; not a test. ~4-6 minutes on a 2-core host.
 """
 
 import argparse
@@ -104,7 +107,11 @@ def echo_main(bare):
         if bare:
             loop = BareLoop(rclpy.get_default_context(), node.subscriptions)
             while rclpy.ok():
-                loop.spin_once()
+                try:
+                    loop.spin_once()
+                except Exception:   # noqa: BLE001 - SIGTERM shut the context mid-callback
+                    if rclpy.ok():
+                        raise
         else:
             ex = make_executor()
             ex.add_node(node)
@@ -149,12 +156,16 @@ def ping_pong(n, separate, kind):
             pub.publish(joint_state(0, ('x',), (0.0,)))
             ex.spin_once(timeout_sec=0.1)
         got.clear()
+        cpu0 = time.process_time() + (_cpu_s(proc.pid) if proc else 0.0)
         t0 = time.perf_counter()
         for k in range(n):
             pub.publish(joint_state(k, ('x',), (float(k),)))
             while len(got) <= k:
                 ex.spin_once(timeout_sec=1.0)
-        return n / (time.perf_counter() - t0)
+        rate = n / (time.perf_counter() - t0)
+        cpu = time.process_time() + (_cpu_s(proc.pid) if proc else 0.0) - cpu0
+        CPU_PER_RT[(kind, separate)] = min(CPU_PER_RT.get((kind, separate), 1.0), cpu / n)
+        return rate
     finally:
         if proc:
             proc.terminate()
@@ -196,9 +207,20 @@ def lockstep(steps, processes, kind, record=False):
                 if not client.spin_until(lambda: all(s.get_publisher_count() > 0
                                                      for s in recorder._subs), 30.0):
                     raise TimeoutError('the recorder did not meet the publishers')
+            pids = {name: p.pid for name, p in graph.procs.items()}
+            cpu0 = {name: _cpu_s(pid) for name, pid in pids.items()}
+            own0 = time.process_time()
             t0 = time.perf_counter()
             run_lockstep(client, graph, steps * 100_000, col, 600.0)
-            return steps / (time.perf_counter() - t0)
+            rate = steps / (time.perf_counter() - t0)
+            # Where the CPU goes, per step: each node process, and this one (the runner,
+            # plus the composed nodes or the recorder when they live here).
+            cpu = {name: (_cpu_s(pid) - cpu0[name]) / steps for name, pid in pids.items()}
+            cpu['this process'] = (time.process_time() - own0) / steps
+            old = CPU_PER_STEP.get((kind, processes, record))
+            if old is None or sum(cpu.values()) < sum(old.values()):
+                CPU_PER_STEP[(kind, processes, record)] = cpu
+            return rate
         finally:
             graph.stop()
             if rec is not None:
@@ -212,6 +234,17 @@ def lockstep(steps, processes, kind, record=False):
             tmp.cleanup()
 
 
+CPU_PER_STEP = {}
+CPU_PER_RT = {}
+
+
+def _cpu_s(pid):
+    """User + system CPU seconds of a process (Linux /proc), all its threads."""
+    with open(f'/proc/{pid}/stat') as f:
+        fields = f.read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def _spin_quietly(executor):
     try:
         executor.spin()
@@ -223,6 +256,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--steps', type=int, default=3000)
     ap.add_argument('--pings', type=int, default=3000)
+    ap.add_argument('--rounds', type=int, default=3, help='ping-pong rounds (best kept)')
+    ap.add_argument('--lockstep-rounds', type=int, default=2,
+                    help='lockstep rounds (best kept)')
     ap.add_argument('--json', default='', help='write the figures here')
     ap.add_argument('--echo', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--bare', action='store_true', help=argparse.SUPPRESS)
@@ -237,17 +273,27 @@ def main(argv=None):
         rows[key] = fn(*a)
         print(f'  {key:48s} {rows[key]:9.0f}', flush=True)
 
-    print(f'{args.pings} round trips, {args.steps} lockstep steps (JointState, reliable)')
-    for kind in ('bare', *EXECUTORS):
-        measure(f'ping-pong {kind}, 1 process (rt/s)', ping_pong, args.pings, False, kind)
-        measure(f'ping-pong {kind}, 2 processes (rt/s)', ping_pong, args.pings, True, kind)
-    for kind in EXECUTORS:
-        measure(f'lockstep {kind}, composed (steps/s)', lockstep, args.steps, False, kind)
-        measure(f'lockstep {kind}, 5 processes (steps/s)', lockstep, args.steps, True, kind)
-    measure('lockstep lean, composed + recorder (steps/s)', lockstep, args.steps, False,
-            'lean', True)
-    measure('lockstep lean, 5 processes + recorder (steps/s)', lockstep, args.steps, True,
-            'lean', True)
+    print(f'{args.pings} round trips (best of {args.rounds}, interleaved), {args.steps} '
+          'lockstep steps (JointState, reliable)')
+    for separate in (False, True):
+        where = '2 processes' if separate else '1 process'
+        best = {}
+        for _ in range(args.rounds):
+            # Interleaved, best of a few: the other tenants' load comes and goes within
+            # seconds, and a ping-pong takes about one.
+            for kind in ('bare', *EXECUTORS):
+                best[kind] = max(best.get(kind, 0.0), ping_pong(args.pings, separate, kind))
+        for kind in ('bare', *EXECUTORS):
+            measure(f'ping-pong {kind}, {where} (rt/s)', lambda v: v, best[kind])
+    loops = [(kind, processes, False) for processes in (False, True) for kind in EXECUTORS]
+    loops += [('lean', False, True), ('lean', True, True)]
+    best = {}
+    for _ in range(args.lockstep_rounds):
+        for key in loops:
+            best[key] = max(best.get(key, 0.0), lockstep(args.steps, *key))
+    for (kind, processes, record), v in best.items():
+        measure(f'lockstep {kind}, {"5 processes" if processes else "composed"}'
+                + (' + recorder' if record else '') + ' (steps/s)', lambda x: x, v)
     bare1 = rows['ping-pong bare, 1 process (rt/s)']
     bare2 = rows['ping-pong bare, 2 processes (rt/s)']
     ratios = {}
@@ -274,9 +320,34 @@ def main(argv=None):
     print('ratios (same run):')
     for k, v in ratios.items():
         print(f'  {k:60s} {v:6.2f}')
+    print('CPU per ping-pong round trip (us, both sides; least of the rounds):')
+    for (kind, separate), v in CPU_PER_RT.items():
+        print(f'  {kind}, {"2 processes" if separate else "1 process"}: {v * 1e6:.0f}')
+    print('CPU per lockstep step (us), by process (least of the rounds):')
+    for (kind, processes, record), cpu in CPU_PER_STEP.items():
+        label = f'{kind}, {"5 processes" if processes else "composed"}' + \
+            (' + recorder' if record else '')
+        print(f'  {label:34s} ' + ', '.join(f'{k} {v * 1e6:.0f}' for k, v in cpu.items())
+              + f'; total {sum(cpu.values()) * 1e6:.0f}')
+    # The same goals in CPU: a step may cost at most twice a bare round trip's CPU
+    # (2 hops per step); less sensitive to the other tenants than the rates.
+    cpu_ratios = {}
+    for kind in EXECUTORS:
+        for processes, separate in ((False, False), (True, True)):
+            step = CPU_PER_STEP.get((kind, processes, False))
+            if step:
+                cpu_ratios[f'{kind} {"processes" if processes else "composed"}: bare rt CPU'
+                           ' / step CPU (goal >= 0.5)'] = \
+                    CPU_PER_RT[('bare', separate)] / sum(step.values())
+    print('ratios in CPU (same run):')
+    for k, v in cpu_ratios.items():
+        print(f'  {k:60s} {v:6.2f}')
     if args.json:
         with open(args.json, 'w') as f:
-            json.dump({'rows': rows, 'ratios': ratios}, f, indent=2)
+            json.dump({'rows': rows, 'ratios': ratios, 'cpu_ratios': cpu_ratios,
+                       'cpu_per_rt_s': {repr(k): v for k, v in CPU_PER_RT.items()},
+                       'cpu_per_step_s': {repr(k): v for k, v in CPU_PER_STEP.items()}},
+                      f, indent=2)
     return 0
 
 

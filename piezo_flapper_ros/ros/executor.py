@@ -7,10 +7,11 @@ gathers the entities once, keeps their handles entered (so nothing it waits on c
 destroyed under it) and gathers them again only when a node adds or removes an entity
 or a node is added or removed (rclpy tells an executor so through `wake()`). Each
 wake-up re-adds the handles to the same wait set (rcl_wait clears the ones not ready),
-waits, and runs every ready callback directly, in this order: subscriptions (each
-drained), services, clients, waitables (QoS event handlers), guard conditions, timers,
-then tasks. Subscriptions before timers: a drive that arrived with a tick is taken
-before the tick (docs/performance.md named the opposite order as a cause of late drives).
+waits, and runs every ready callback directly, in this order: subscriptions (one
+message each, all queued when one has a backlog), services, clients, waitables (QoS
+event handlers), guard conditions, timers, then tasks. Subscriptions before timers: a
+drive that arrived with a tick is taken before the tick (docs/performance.md named the
+opposite order as a cause of late drives).
 
 Callback groups are not consulted: every callback runs in the spinning thread, one at
 a time, which is what a mutually exclusive group asks for. A callback that returns a
@@ -18,8 +19,8 @@ coroutine, and `create_task`, run as rclpy Tasks resumed at each wake-up.
 
 rclpy internals used (pinned to the rclpy version in requirements.txt; INTERNALS names
 them and test/test_executor.py fails naming any that changed): the `_rclpy.WaitSet`
-binding, the entity handles' take calls and their `__enter__`/`__exit__`, and
-`Subscription._callback_type`.
+binding, the entity handles' take calls and their `__enter__`/`__exit__`,
+`Subscription._callback_type` and the EventHandler's event handle.
 """
 
 import inspect
@@ -60,6 +61,11 @@ INTERNALS = (
 # At most this many messages are taken from one subscription per wake-up: a queue that
 # refills as fast as it drains must not keep the timers and services waiting.
 MAX_TAKES_PER_WAKE = 100
+# No wait is longer than this: rclpy's own signal handler shuts the context down in C
+# (no Python on_shutdown callback) and its guard can fire just before, so a wait with no
+# limit could miss the shutdown (seen: an echo process that ignored SIGTERM). 10 empty
+# wake-ups a second cost an idle node ~1 ms of CPU per second.
+MAX_WAIT_NS = 100_000_000
 
 
 async def _await(coro):
@@ -80,6 +86,15 @@ class _Entities:
         self.events = []        # (event handle, EventHandler): QoS events, added directly
         self.by_pointer = {}    # (kind, pointer) -> (handle, entity)
         self.wait_set = None
+        self.backlog = set()    # subscriptions that had more than one message last time
+        self.ready_before = set()
+
+    def finish(self):
+        """Flat handle lists for the per-wake-up loop."""
+        self.sub_handles = [h for h, _ in self.subs]
+        self.service_handles = [h for h, _ in self.services]
+        self.guard_handles = [h for h, _ in self.guards]
+        self.event_handles = [h for h, _ in self.events]
 
     def release(self):
         if self.wait_set is not None:
@@ -249,9 +264,9 @@ class LeanExecutor(Executor):
                 return
             if self._dirty or self._entities is None:
                 self._rebuild()
-            left = -1
+            left = MAX_WAIT_NS
             if deadline is not None:
-                left = max(0, deadline - now())
+                left = min(MAX_WAIT_NS, max(0, deadline - now()))
             if self._wait_and_run(left):
                 return
             if deadline is not None and now() >= deadline:
@@ -339,30 +354,34 @@ class LeanExecutor(Executor):
             n[3] += k.num_clients
             n[4] += k.num_services
         ents.wait_set = _rclpy.WaitSet(*n, ctx)
+        ents.finish()
 
     def _wait_and_run(self, timeout_ns):
         """Wait once; run what is ready; True when a callback of the nodes' ran."""
         ents = self._entities
         ws = ents.wait_set
         ws.clear_entities()
-        for h, _ in ents.subs:
-            ws.add_subscription(h)
-        for h, _ in ents.services:
-            ws.add_service(h)
+        add = ws.add_subscription
+        for h in ents.sub_handles:
+            add(h)
+        add = ws.add_service
+        for h in ents.service_handles:
+            add(h)
         for h, _ in ents.clients:
             ws.add_client(h)
         for h, _ in ents.timers:
             ws.add_timer(h)
-        for h, _ in ents.guards:
-            ws.add_guard_condition(h)
-        event_index = [ws.add_event(h) for h, _ in ents.events]
+        add = ws.add_guard_condition
+        for h in ents.guard_handles:
+            add(h)
+        add = ws.add_event
+        event_index = [add(h) for h in ents.event_handles]
         for w in ents.waitables:
             w.add_to_wait_set(ws)
-        if not self._context.ok():
-            raise ExternalShutdownException()
         try:
             ws.wait(timeout_ns)
         except Exception:
+            # A context shut down under the wait; its on_shutdown wake usually wins.
             if not self._context.ok():
                 raise ExternalShutdownException()
             raise
@@ -373,15 +392,25 @@ class LeanExecutor(Executor):
             raise ExternalShutdownException()
         by = ents.by_pointer
         ran = False
-        for p in ws.get_ready_entities('subscription'):
+        ready = ws.get_ready_entities('subscription')
+        backlog, before = ents.backlog, ents.ready_before
+        for p in ready:
             got = by.get(('subscription', p))
             if got is not None:
-                ran = self._take_all(*got) or ran
+                # Drained only when it had a backlog last time or is ready again at once:
+                # an empty take costs ~5 us, and in the loop a queue holds one message.
+                taken = self._take(*got, p in backlog or p in before)
+                if taken > 1:
+                    backlog.add(p)
+                else:
+                    backlog.discard(p)
+                ran = ran or taken > 0
+        ents.ready_before = set(ready)
         for p in ws.get_ready_entities('service'):
             got = by.get(('service', p))
             if got is not None:
                 ran = self._serve(*got) or ran
-        for p in ws.get_ready_entities('client'):
+        for p in (ws.get_ready_entities('client') if ents.clients else ()):
             got = by.get(('client', p))
             if got is not None:
                 ran = self._take_response(*got) or ran
@@ -403,26 +432,27 @@ class LeanExecutor(Executor):
                 gc = got[1]
                 if gc.callback:
                     self._result(gc.callback())
-        for p in ws.get_ready_entities('timer'):
+        for p in (ws.get_ready_entities('timer') if ents.timers else ()):
             got = by.get(('timer', p))
             if got is not None:
                 ran = self._call_timer(*got) or ran
         return self._run_tasks() or ran
 
     # -- one entity each ----------------------------------------------------------------
-    def _take_all(self, handle, sub):
-        raw, ran = sub.raw, False
+    def _take(self, handle, sub, drain):
+        """Take one message (all queued, up to MAX_TAKES_PER_WAKE, when drain); count."""
+        raw, taken = sub.raw, 0
         with_info = sub._callback_type is not Subscription.CallbackType.MessageOnly
-        for _ in range(MAX_TAKES_PER_WAKE):
+        for _ in range(MAX_TAKES_PER_WAKE if drain else 1):
             try:
                 got = handle.take_message(sub.msg_type, raw)
             except InvalidHandle:
-                return ran
+                return taken
             if got is None:
-                return ran
-            ran = True
+                return taken
+            taken += 1
             self._result(sub.callback(*got) if with_info else sub.callback(got[0]))
-        return ran
+        return taken
 
     def _serve(self, handle, srv):
         try:
