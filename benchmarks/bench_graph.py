@@ -290,7 +290,8 @@ def main(argv=None):
     best = {}
     for _ in range(args.lockstep_rounds):
         for key in loops:
-            best[key] = max(best.get(key, 0.0), lockstep(args.steps, *key))
+            kind, processes, record = key
+            best[key] = max(best.get(key, 0.0), lockstep(args.steps, processes, kind, record))
     for (kind, processes, record), v in best.items():
         measure(f'lockstep {kind}, {"5 processes" if processes else "composed"}'
                 + (' + recorder' if record else '') + ' (steps/s)', lambda x: x, v)
