@@ -410,13 +410,15 @@ def test_quick_chirp_reports_no_resonance_from_outside_its_band(tmp_path):
     # Said, but not as a problem of the run: experiment.evaluate_checks reads `problems`.
     assert rep['chirp']['note'].startswith('no resonance up to 292 Hz')
     assert rep['problems'] == []
-    # -3 dB from the lowest coherent bin, as before, up to the band's top: 247.7 Hz,
-    # Table 7's > 150 Hz met, as the campaign's check says.
+    # -3 dB from the lowest coherent bin, as before, up to the band's top: 182.6 Hz on
+    # the default plant (issue 18's assembly), Table 7's > 150 Hz met, as the campaign's
+    # check says.
     below = (coh >= 0.9) & (f > 0.0) & (f <= 292.0)
     assert rep['bandwidth_3db_hz'] == bandwidth_3db_hz(f[below], h[below])
     assert 150.0 < rep['bandwidth_3db_hz'] < 292.0
-    # The plot shows no bin outside the band (the +150 dB ones were above 300 Hz).
-    assert np.all(np.abs(20 * np.log10(np.abs(h[used]))) < 10.0)
+    # The plot shows no bin outside the band (the +150 dB ones were above 300 Hz); inside
+    # it the loop falls from 0 dB to -10.1 dB at 292 Hz, past its 182.6 Hz bandwidth.
+    assert np.all(np.abs(20 * np.log10(np.abs(h[used]))) < 20.0)
     assert np.all(np.isnan(data['bode']['phase_deg'][~used]))
 
 

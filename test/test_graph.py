@@ -283,8 +283,13 @@ def test_live_ki_change_takes_effect_without_a_bump(base_run):
     # ...and it lands in /parameter_events, so a recorder has it.
     names = [p.name for e in events if e.node == '/pi_controller' for p in e.changed_parameters]
     assert 'ki' in names
-    # ...and from then on the controller behaves differently at every step.
-    assert np.all(drive[k:] != baseline[k:])
+    # ...and from then on the controller behaves differently at every step where it is
+    # not held at a drive limit: a clamped drive is the limit whatever the integral holds
+    # (on the mounted stack, issue 18, the sine's last descent takes both runs to -20 V).
+    lo, hi = thesis.AMP_OUTPUT_MIN_V, thesis.AMP_OUTPUT_MAX_V
+    held = np.isin(drive, (lo, hi)) & (drive == baseline)
+    assert np.count_nonzero(~held[k:]) > 0.9 * (len(drive) - k)
+    assert np.all(drive[k:][~held[k:]] != baseline[k:][~held[k:]])
 
 
 def test_rejected_cross_parameter_changes_leave_old_values():
