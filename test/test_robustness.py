@@ -25,6 +25,7 @@ RATE = 10000.0
 F = 10.0
 CYCLES = 3
 STROKE = thesis.CLOSED_LOOP_STROKE_M
+END_NS = int(round(CYCLES / F * RATE)) * 100_000     # the run's last step
 
 
 def _params():
@@ -78,7 +79,11 @@ def _bad_messages(now_ns):
                                       (0.0, 0.0))),
           ('reference', joint_state(ahead, ('reference',), (1e-6,))),
           ('feedforward', joint_state(ahead, ('feedforward',), (1e-6,), (10.0,)))]
-    m += [('measurement', joint_state(now_ns + 20_000_000 + k * 100_000,
+    # The flood starts 20 ms past the run's end, not past now: the plant runs on while
+    # the ~240 messages go out, and a well-formed sample it has come within
+    # max_stamp_lead_s of is its own to the nodes (docs/faults.md, "What remains"):
+    # stepped, it stalled the loop into the watchdog, and the run was changed.
+    m += [('measurement', joint_state(END_NS + 20_000_000 + k * 100_000,
                                       ('strain_gauge', 'laser'), (1e-6, 1e-6), (0.0, 0.0)))
           for k in range(200)]
     return m
@@ -93,7 +98,7 @@ def test_malformed_messages_mid_run_change_nothing():
     forged = set()
     try:
         graph.start()
-        end = int(round(CYCLES / F * RATE)) * 100_000
+        end = END_NS
         col = Collector(client, '', ('measurement', 'drive'), end_ns=end)
         client.wait_for_graph(graph, 60.0)
 
