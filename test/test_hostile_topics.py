@@ -16,7 +16,7 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from piezo_flapper_ros.nodes.common import (MAX_FUTURE_NS, joint_state, STAMP_DRIFT,
-                                            STAMP_LEAD_S, StampBuffer)
+                                            STAMP_HORIZON_S, STAMP_LEAD_S, StampBuffer)
 
 DT_NS = 100_000             # 10 kHz lockstep step
 LEAD_NS = int(STAMP_LEAD_S * 1e9)
@@ -151,6 +151,33 @@ def test_realtime_bound_follows_a_drifting_target_but_not_a_forger(ctx):
         assert 1e-4 < STAMP_DRIFT
         assert refused == 0, node.guard.counts      # no real sample refused
         assert node.guard.counts['stamp_in_future'] == 3 * 20     # every forged one
+    finally:
+        node.destroy_node()
+
+
+def test_realtime_bound_survives_a_stalled_publisher_catching_up(ctx):
+    # 1 kHz, the publisher stalled 300 ms at sample 100, then draining its backlog at
+    # 0.2 ms a sample: 300 samples published late (a lower lead), then on time again.
+    # With the lead kept over 64 samples (issue 22's first bound) the backlog pushed the
+    # true lead out and every sample after the catch-up was refused (the bridge run of
+    # test_hardware_bridge: 1620 of 2501 intervals without their drive); kept over
+    # STAMP_HORIZON_S of publication time, none is, and a forger is still refused.
+    node = controller(ctx, False, max_sample_age_s=0.0)
+    try:
+        t0 = node.get_clock().now().nanoseconds
+        lead, dt = 5_000_000, 1_000_000
+        assert 0.3 < STAMP_HORIZON_S
+        pub = t0
+        for k in range(1000):
+            due = t0 + k * dt
+            pub = due + 300_000_000 if k == 100 else max(due, pub + 200_000)
+            step(node, t0 + lead + k * dt, pub)
+            assert node.stepper.last_ns == t0 + lead + k * dt, (k, node.guard.counts)
+        assert 'stamp_in_future' not in node.guard.counts
+        last = node.stepper.last_ns
+        step(node, last + 20_000_000, pub)      # 20 ms beyond the lead: refused
+        assert node.stepper.last_ns == last
+        assert node.guard.counts['stamp_in_future'] == 3
     finally:
         node.destroy_node()
 

@@ -163,6 +163,10 @@ STAMP_LEAD_S = 0.01
 # Real time: fastest the stamps' lead over their publication time may grow (1000 ppm;
 # a crystal's drift is below 100 ppm), however many forged stamps try to push it.
 STAMP_DRIFT = 1e-3
+# Real time: how long (publication time) the largest lead is kept. Longer than a loaded
+# host's publisher stalls (a 1.9 s backlog measured, docs/faults.md); a target that falls
+# behind (its overruns) is followed within it.
+STAMP_HORIZON_S = 2.0
 
 
 class StampBound:
@@ -173,20 +177,25 @@ class StampBound:
     lookahead). Real time: the bridge stamps on the target's clock, which drifts from the
     host's, so the bound is not the host clock but the lead of a stamp over the time its
     message was published (the middleware's source timestamp, the publisher's own clock):
-    the largest lead of the last ``window`` accepted samples, each taken in no faster than
-    STAMP_DRIFT allows, plus ``lead_ns``. A forger can push that reference at 1 ms per
-    second at most, and a forgery more than ``lead_ns`` ahead is refused at once. In real
+    the largest lead of the accepted samples published in the last ``horizon_s``, each
+    taken in no faster than STAMP_DRIFT allows, plus ``lead_ns``. A forger can push that
+    reference at 1 ms per second at most, and a forgery more than ``lead_ns`` ahead is
+    refused at once. A horizon in time, not in samples: a stalled publisher's backlog
+    (every sample late, a lower lead) must not push the true lead out of it, or every
+    sample after the catch-up would be refused (issue 22's 64-sample window did). In real
     time before the first accepted stamp, and for a message without a publication time
     (handed over in process), the node's clock + MAX_FUTURE_NS holds (a restarted node,
     a target that drifted during a long run).
     """
 
-    def __init__(self, node, sim_time, lead_s=STAMP_LEAD_S, window=64):
+    def __init__(self, node, sim_time, lead_s=STAMP_LEAD_S, horizon_s=STAMP_HORIZON_S):
         import collections
         self.node = node
         self.sim_time = sim_time
         self.lead_ns = int(round(lead_s * 1e9))
-        self.leads = collections.deque(maxlen=window)
+        self.horizon_ns = int(round(horizon_s * 1e9))
+        # (publication ns, lead ns), leads strictly falling: the first is the largest.
+        self.leads = collections.deque()
         self.last_src = None
         self.clock_max = 0
 
@@ -204,7 +213,7 @@ class StampBound:
         if not src_ns or not self.leads:
             # No publication time (a message handed over in process): the clock's bound.
             return t_ns - (now + MAX_FUTURE_NS)
-        return (t_ns - src_ns) - (max(self.leads) + self.lead_ns)
+        return (t_ns - src_ns) - (self.leads[0][1] + self.lead_ns)
 
     def observe(self, t_ns, src_ns=None):
         """Take an accepted stamp as the plant's time (real time: its lead, rate-limited)."""
@@ -212,11 +221,19 @@ class StampBound:
             return
         src = src_ns
         lead = t_ns - src
-        if self.leads:
+        leads = self.leads
+        if leads:
             grow = STAMP_DRIFT * max(0, src - self.last_src)
-            lead = min(lead, max(self.leads) + int(grow))
-        self.leads.append(lead)
-        self.last_src = src
+            lead = min(lead, leads[0][1] + int(grow))
+        while leads and leads[-1][1] <= lead:
+            leads.pop()
+        leads.append((src, lead))
+        # Aged by publication time, never past this node's clock: a forged publication
+        # time ahead must not push the true lead out of the horizon.
+        edge = min(src, self.node.get_clock().now().nanoseconds) - self.horizon_ns
+        while leads[0][0] < edge and len(leads) > 1:
+            leads.popleft()
+        self.last_src = src if self.last_src is None else max(self.last_src, src)
 
 
 class StampBuffer:
