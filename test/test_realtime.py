@@ -303,25 +303,30 @@ def _ns(m):
 
 
 class _Return:
-    """When a restarted node's subscription on `topic` is back in the graph (wall ns).
+    """When a restarted node's endpoints are all back in the graph (wall ns).
 
-    poll() looks at most every 50 ms (a graph query per spin would cost the loop's CPU)
-    and always returns True, so it can ride along in a spin_until predicate.
+    `endpoints`: (kind, topic) pairs, kind 'sub' or 'pub'. Its subscriptions alone do not
+    make it able to publish to this runner: what its new publisher sends before it has
+    matched the runner's reader is lost (a CI run: the analyzer's measurement subscription
+    back in time for two cycles, neither cycle received). poll() looks at most every 50 ms
+    (a graph query per spin would cost the loop's CPU) and always returns True, so it can
+    ride along in a spin_until predicate.
     """
 
-    def __init__(self, client, node, topic):
-        self.client, self.node, self.topic = client, node, topic
+    def __init__(self, client, node, endpoints):
+        self.client, self.node, self.endpoints = client, node, tuple(endpoints)
         self.after = None     # the restart's wall time: look from then on
         self.at = None
         self._next = 0.0
         # A SIGKILLed node's endpoints linger in discovery until its lease ends: the new
-        # one is the one with a GID not seen before the kill.
-        self._old = set(self._gids())
+        # ones are those with a GID not seen before the kill.
+        self._old = {e: set(self._gids(*e)) for e in self.endpoints}
 
-    def _gids(self):
-        return [bytes(i.endpoint_gid) for i in
-                self.client.node.get_subscriptions_info_by_topic(self.topic)
-                if i.node_name == self.node]
+    def _gids(self, kind, topic):
+        node = self.client.node
+        info = (node.get_subscriptions_info_by_topic if kind == 'sub'
+                else node.get_publishers_info_by_topic)(topic)
+        return [bytes(i.endpoint_gid) for i in info if i.node_name == self.node]
 
     def since(self, t_ns):
         self.after, self.at = t_ns, None
@@ -330,7 +335,7 @@ class _Return:
         if self.after is None or self.at is not None or time.monotonic() < self._next:
             return True
         self._next = time.monotonic() + 0.05
-        if set(self._gids()) - self._old:
+        if all(set(self._gids(*e)) - self._old[e] for e in self.endpoints):
             self.at = time.time_ns()
         return True
 
@@ -372,8 +377,9 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
         # The run's origin, as every node takes it (the first sample may not be ours).
         origin = _ns(first) - int(round(entry(first, RUN_TIME, 'position') * 1e9))
 
-        back = _Return(client, 'hysteresis_analyzer', '/measurement')
-        assert back._old, 'the analyzer is not subscribed to measurement'
+        back = _Return(client, 'hysteresis_analyzer',
+                       [('sub', '/measurement'), ('sub', '/reference'), ('pub', '/analysis')])
+        assert all(back._old.values()), ('the analyzer is not in the graph', back._old)
 
         def reach(run_s):
             # By the wall clock the plant stamps with, not by what this runner has seen
@@ -526,8 +532,8 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
     # Killed 1.3 s into the sine, the analyzer cannot have seen cycle 0 or 1 whole again.
     assert all(k >= 2 for k in restarted), restarted
     # Started under time sharing beside the real-time loop, its ~2 s start ends when the
-    # host lets it: the cycles it can close are those that began after its subscription
-    # was back in the graph (the runner's own record of it); with none, nothing to check.
+    # host lets it: the cycles it can close are those that began after its endpoints were
+    # back in the graph (the runner's own record of it); with none, nothing to check.
     possible = [k for k in range(2, cycles)
                 if back.at is not None and back.at <= origin + (START_S + k / F) * 1e9]
     if not possible:
