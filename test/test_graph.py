@@ -288,6 +288,8 @@ def test_live_ki_change_takes_effect_without_a_bump(base_run):
     # (on the mounted stack, issue 18, the sine's last descent takes both runs to -20 V).
     lo, hi = thesis.AMP_OUTPUT_MIN_V, thesis.AMP_OUTPUT_MAX_V
     held = np.isin(drive, (lo, hi)) & (drive == baseline)
+    # The clamp holds only on that last descent: the exclusion must not hollow the check,
+    # so at least 90 % of the steps after the change are compared (a bound, not a figure).
     assert np.count_nonzero(~held[k:]) > 0.9 * (len(drive) - k)
     assert np.all(drive[k:][~held[k:]] != baseline[k:][~held[k:]])
 
