@@ -33,16 +33,20 @@ def select(paths, full):
     return [s for s in scenarios if full or s.quick]
 
 
-def identified_compensator(report_dir, fit_report=None):
-    """Fit the compensator's Bouc-Wen set to the identification run's bag (issue 18).
+def identified_compensator(report_dir, model='bare_apa'):
+    """Fit the compensator's Bouc-Wen set to an identification run's bag (issue 18).
 
-    The run is the bare APA (stroke gain 1: the laser sees the free stroke), as Table 12
-    was made (Section 3.4.5); `identify` fits it as it fits any open-loop bag. Returns the
-    bouc_wen_* values for the compensator and the fit's summary.
+    ``model`` 'bare_apa': the bare APA (stroke gain 1: the laser sees the free stroke),
+    as Table 12 was made (Section 3.4.5); 'assembly': the mounted assembly, the laser at
+    the nozzle point, the design stroke gain (coupling x lever, Section 3.5.2 and Table
+    13). `identify` fits it as it fits any open-loop bag. Returns the bouc_wen_* values
+    for the compensator and the fit's summary.
     """
     from . import identify
+    from .core.plant import PlantParams
     run = identify.load_run(os.path.join(report_dir, 'bag'))
-    report, fit, _, _ = identify.identify([run], stroke_gain=1.0)
+    gain = 1.0 if model == 'bare_apa' else PlantParams().stroke_gain
+    report, fit, _, _ = identify.identify([run], stroke_gain=gain)
     p = fit.params
     values = {f'bouc_wen_{k}': float(getattr(p, k)) for k in ('A', 'B', 'C', 'd', 'n')}
     return values, report['fit']
@@ -190,7 +194,7 @@ def write_summary(out_dir, reports, full, processes, wall, identification=None):
                         'plots': plots})
     summary = {'full': full, 'processes': processes, 'wall_time_s': wall,
                'passed': all(e['passed'] for e in entries), 'runs': entries,
-               'identified_compensator': identification}
+               'identified_compensators': identification or {}}
     with open(os.path.join(out_dir, 'campaign.json'), 'w') as f:
         json.dump(summary, f, indent=2, sort_keys=True, default=experiment._json_default)
     lines = ['# Thesis campaign on the simulator', '',
@@ -222,10 +226,13 @@ def write_summary(out_dir, reports, full, processes, wall, identification=None):
             lines.append(f"- {e['scenario']}: {links}")
     if identification:
         lines += ['', '## Compensator', '',
-                  "Every run's compensator holds the set `identify` fitted to the bare-APA "
-                  '1 Hz triangle run (Section 3.4.5, Table 12), never the plant\'s own: '
-                  + ', '.join(f'{k} {v:.6g}' for k, v in identification['values'].items())
-                  + f" (from {identification['run']})."]
+                  "Every run's compensator holds a set `identify` fitted to an open-loop 1 Hz "
+                  "triangle run, never the plant's own: the bare APA's (Section 3.4.5, Table "
+                  "12) for the thesis profile, the one the scenario's tuned_model names for "
+                  'the tuned profile (docs/campaign.md section 0).', '']
+        for model, ident in sorted(identification.items()):
+            lines.append(f'- {model}: ' + ', '.join(
+                f'{k} {v:.6g}' for k, v in ident['values'].items()) + f" (from {ident['run']})")
     lines += ['', 'Where a figure cannot match, the scenario file and docs/model.md say why.']
     with open(os.path.join(out_dir, 'campaign.md'), 'w') as f:
         f.write('\n'.join(lines) + '\n')
@@ -261,11 +268,14 @@ def main(argv=None):
     except (scn.ScenarioError, FileNotFoundError) as e:
         print(f'campaign: {e}', file=sys.stderr)
         return experiment.EXIT_BAD_INPUT
-    if not any(s.identifies for s in chosen):
-        # The compensator's model comes from the identification run: always run it.
-        ident = [s for s in select(paths, True) if s.identifies]
+    # Every compensator comes from an identification run: run each one a chosen run needs.
+    needed = {scn.model_for(s, p) for s in chosen for p in s.profiles}
+    have = {s.identified_model for s in chosen if s.identifies}
+    for model in sorted(needed - have):
+        ident = [s for s in select(paths, True) if s.identifies and s.identified_model == model]
         if not ident:
-            print('campaign: no identification scenario (identifies: true)', file=sys.stderr)
+            print(f'campaign: no identification scenario for {model} (identifies: true, '
+                  f'identified_model: {model})', file=sys.stderr)
             return experiment.EXIT_BAD_INPUT
         chosen = ident[:1] + chosen
     os.makedirs(args.out, exist_ok=True)
@@ -279,7 +289,7 @@ def main(argv=None):
           f"({'full' if args.full else 'quick subset' if not args.only else 'chosen'}), "
           f'{total:,} lockstep steps; output in {args.out}', flush=True)
     reports = []
-    identification = None
+    identification = {}
     t0 = time.monotonic()
     for i, (s, p) in enumerate(plan, 1):
         _, _, ref = experiment.prepare(s, p)
@@ -288,14 +298,15 @@ def main(argv=None):
         def on_progress(t, i=i, s=s, ref=ref):
             progress.update(i, len(plan), s, t, ref.duration, s.control_rate_hz)
 
-        comp = None if identification is None else identification['values']
+        comp = identification.get(scn.model_for(s, p), {}).get('values')
         try:
             report = experiment.run(s, args.out, args.processes, on_progress=on_progress,
                                     profile=p, compensator=comp)
-            if s.identifies and identification is None:
+            if s.identifies and s.identified_model not in identification:
                 values, fit = identified_compensator(
-                    os.path.join(args.out, report['scenario']))
-                identification = {'run': report['scenario'], 'values': values, 'fit': fit}
+                    os.path.join(args.out, report['scenario']), s.identified_model)
+                identification[s.identified_model] = {'run': report['scenario'],
+                                                      'values': values, 'fit': fit}
         except (scn.ScenarioError, TimeoutError, RuntimeError, ValueError) as e:
             print(f'campaign: {s.name}: run failed: {e}', file=sys.stderr)
             return experiment.EXIT_RUN_FAILED

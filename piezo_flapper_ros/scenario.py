@@ -17,7 +17,9 @@ A scenario is a YAML mapping (config/scenarios/*.yaml):
       hysteresis_analyzer: {...}
     bouc_wen_set: table12               # optional: a named set for the compensator
     profiles: [thesis, tuned]           # controller profiles to run (default [thesis])
-    identifies: false                   # the campaign's identification run (issue 18)
+    identifies: false                   # a campaign identification run (issue 18)
+    identified_model: bare_apa          # identification runs: the model it identifies
+    tuned_model: assembly               # the identified model the tuned profile uses
     analysis: {kind: cycles|step|chirp, gauge: false, model_error: false}
                                         # gauge: also read the strain gauge; model_error:
                                         # Section 4.2's model-vs-measurement figure
@@ -26,9 +28,11 @@ A scenario is a YAML mapping (config/scenarios/*.yaml):
 
 Profiles (issue 18, docs/campaign.md): `thesis` runs the thesis's PI (THESIS_GAINS, Section
 4.3, the unit reading in docs/campaign.md) and reads hysteresis the thesis's way (the check
-metric hysteresis_percent is evaluated on hysteresis_thesis_percent); `tuned` runs the
-project's tuning, TUNED_GAINS at the scenario's rate (`tune` on the identified model), where
-the scenario's pi_controller sets no gains of its own.
+metric hysteresis_percent is evaluated on hysteresis_thesis_percent) with the compensator
+identified on the bare APA (Section 3.4.5); `tuned` runs the project's tuning on the model
+`tuned_model` names: its compensator is identify's fit to that identification run, its
+gains TUNED_GAINS[tuned_model] at the scenario's rate (`tune` on that identified model),
+where the scenario's pi_controller sets no gains of its own.
 
 Unknown keys, wrong types and missing fields raise ScenarioError with one line that
 names the file, the key and what was expected.
@@ -53,19 +57,37 @@ THESIS_GAINS = {'kp': 0.05 * 20.0 * 1e6, 'ki': 250.0 * 20.0 * 1e6}
 # Those gains ring below a few kHz in discrete time (ki x stroke gain x d / rate = 0.33 at
 # 5 kHz, 1.65 at 1 kHz): thesis-profile runs step at least this fast (docs/campaign.md).
 THESIS_MIN_RATE_HZ = 5000.0
-# The project's own tuning (issue 18): `tune` (core/tuning.py, Table 7's step spec, mode pi)
-# on the campaign's identified model, the bare-APA stack `identify` fits to
-# identification_bare_apa_1hz on the design assembly (docs/campaign.md section 0), one
-# set per control rate the tuned runs use. test_tuning.py re-runs it at 10 kHz.
+# The identified models (issue 18), each fitted by the campaign with `identify` to its own
+# open-loop 1 Hz triangle run (identified_model): the bare APA as the thesis fitted Table 12
+# (Section 3.4.5; stroke gain 1, the laser on the APA tip), and the mounted assembly the
+# loop actually drives (the laser at the nozzle point, the design stroke gain of Section
+# 3.5.2 and Table 13). The thesis profile always uses the bare APA's.
+IDENTIFIED_MODELS = ('bare_apa', 'assembly')
+# The project's own tuning: `tune` (core/tuning.py, Table 7's step spec, mode pi) on each
+# identified model (its stack on the design assembly, coupling 0.685, lever 0.8), one set
+# per control rate the tuned runs use (docs/campaign.md section 0). test_tuning.py re-runs
+# both at 10 kHz. On the assembly's wider loop (smaller slope d - A) the same margins allow
+# a larger integral gain; the bare APA's gains suit a plant with the bare APA's stack (the
+# rate-dependent beyond_* plant).
 TUNED_GAINS = {
-    1000.0: {'kp': 2813552.411198329, 'ki': 3153266005.487162,
-             'tracking_time_constant': 0.00025},
-    2000.0: {'kp': 1906762.5603399915, 'ki': 4724639440.297931,
-             'tracking_time_constant': 0.0004035784284567021},
-    5000.0: {'kp': 798163.354495991, 'ki': 6573311587.461331,
-             'tracking_time_constant': 0.00012142484710727801},
-    10000.0: {'kp': 5149.260453998797, 'ki': 5110966247.12116,
-              'tracking_time_constant': 0.0001}}
+    'assembly': {
+        1000.0: {'kp': 3785630.8512543715, 'ki': 4285333787.648737,
+                 'tracking_time_constant': 0.016},
+        2000.0: {'kp': 1089222.578678249, 'ki': 4593783539.435314,
+                 'tracking_time_constant': 0.00025},
+        5000.0: {'kp': 927114.0898235918, 'ki': 7890747345.89327,
+                 'tracking_time_constant': 0.0001},
+        10000.0: {'kp': 61386.35337028571, 'ki': 6643402886.159652,
+                  'tracking_time_constant': 0.0002}},
+    'bare_apa': {
+        1000.0: {'kp': 2813552.411198329, 'ki': 3153266005.487162,
+                 'tracking_time_constant': 0.00025},
+        2000.0: {'kp': 1906762.5603399915, 'ki': 4724639440.297931,
+                 'tracking_time_constant': 0.0004035784284567021},
+        5000.0: {'kp': 798163.354495991, 'ki': 6573311587.461331,
+                 'tracking_time_constant': 0.00012142484710727801},
+        10000.0: {'kp': 5149.260453998797, 'ki': 5110966247.12116,
+                  'tracking_time_constant': 0.0001}}}
 
 
 class ScenarioError(ValueError):
@@ -91,12 +113,14 @@ class Scenario:
     time_mode: str = 'lockstep'
     profiles: list = field(default_factory=lambda: ['thesis'])
     identifies: bool = False
+    identified_model: str = 'bare_apa'
+    tuned_model: str = 'assembly'
 
     def as_dict(self):
         return {k: getattr(self, k) for k in (
             'name', 'reproduces', 'description', 'control_rate_hz', 'nodes', 'analysis',
             'checks', 'thesis', 'seed', 'quick', 'bouc_wen_set', 'time_mode', 'profiles',
-            'identifies')}
+            'identifies', 'identified_model', 'tuned_model')}
 
 
 _FIELDS = {
@@ -105,6 +129,7 @@ _FIELDS = {
     'checks': (list, False), 'thesis': (dict, False), 'seed': (int, False),
     'quick': (bool, False), 'bouc_wen_set': (str, False), 'time_mode': (str, False),
     'profiles': (list, False), 'identifies': (bool, False),
+    'identified_model': (str, False), 'tuned_model': (str, False),
 }
 
 
@@ -214,10 +239,15 @@ def load(path):
             len(set(profiles)) != len(profiles):
         raise ScenarioError(f'{where}: profiles: expected distinct names out of '
                             f'{", ".join(PROFILES)}, got {profiles!r}')
-    if 'tuned' in profiles and float(data['control_rate_hz']) not in TUNED_GAINS:
+    for key in ('identified_model', 'tuned_model'):
+        if data.get(key, IDENTIFIED_MODELS[0]) not in IDENTIFIED_MODELS:
+            raise ScenarioError(f'{where}: {key}: expected one of '
+                                f'{", ".join(IDENTIFIED_MODELS)}, got {data[key]!r}')
+    gains = TUNED_GAINS[data.get('tuned_model', 'assembly')]
+    if 'tuned' in profiles and float(data['control_rate_hz']) not in gains:
         raise ScenarioError(f'{where}: profile tuned: no tuned gains for '
                             f'{data["control_rate_hz"]} Hz (scenario.TUNED_GAINS has '
-                            f'{", ".join(f"{r:g}" for r in TUNED_GAINS)} Hz)')
+                            f'{", ".join(f"{r:g}" for r in gains)} Hz)')
     for i, check in enumerate(data.get('checks', [])):
         if 'profile' in check and check['profile'] not in profiles:
             raise ScenarioError(f'{where}: checks[{i}].profile: expected one of '
@@ -246,18 +276,25 @@ def for_profile(scenario, profile):
     return scenario
 
 
+def model_for(scenario, profile):
+    """Return the identified model whose compensator a run of this profile holds."""
+    return scenario.tuned_model if profile == 'tuned' else 'bare_apa'
+
+
 def node_parameters(scenario, profile=None, compensator=None):
     """Return the per-node parameter dicts this scenario sets (before graph defaults).
 
-    ``profile`` 'thesis' replaces the PI gains by THESIS_GAINS; ``compensator`` (a dict of
-    bouc_wen_* values, e.g. from the campaign's identification run) is the compensator's
-    model where the scenario does not set one itself.
+    ``profile`` 'thesis' replaces the PI gains by THESIS_GAINS, 'tuned' fills in
+    TUNED_GAINS of the scenario's tuned_model; ``compensator`` (a dict of bouc_wen_*
+    values, e.g. from the campaign's identification run of the profile's model, see
+    model_for) is the compensator's model where the scenario does not set one itself.
     """
     nodes = {n: dict(v) for n, v in scenario.nodes.items()}
     if profile == 'thesis':
         nodes.setdefault('pi_controller', {}).update(THESIS_GAINS)
     elif profile == 'tuned':
-        for k, v in TUNED_GAINS[float(scenario.control_rate_hz)].items():
+        rate = float(scenario.control_rate_hz)
+        for k, v in TUNED_GAINS[scenario.tuned_model][rate].items():
             nodes.setdefault('pi_controller', {}).setdefault(k, v)
     if scenario.bouc_wen_set:
         # The compensator's model only: the plant is the one default plant (issue 18), and

@@ -44,7 +44,8 @@ def _summary(d):
         return json.load(f)
 
 
-# Each mode's campaign (5 runs, 13,600 lockstep steps) took 80-100 s on a quiet host and
+# Each mode's campaign (5 runs, 13,600 lockstep steps; 6 and 16,600 since issue 18's
+# assembly identification run) took 80-100 s on a quiet host and
 # 300-310 s at load 15: pytest.ini's 300 s hang limit is raised for the two tests that
 # make them (test_both_modes_give_the_same_figures makes them if these did not).
 CAMPAIGN_TIMEOUT_S = 900
@@ -57,36 +58,44 @@ def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns, 
     mounted = PlantParams().mounted_bouc_wen
     for processes, (code, d) in {mode: campaigns(mode)}.items():   # one mode per test
         s = _summary(d)
-        # The identification run first, then each scenario (file order) under both
-        # profiles.
+        # The identification runs first (the thesis profile's bare APA, the tuned
+        # profile's mounted assembly), then each scenario (file order) under both profiles.
         names = [r['scenario'] for r in s['runs']]
-        assert names == ['identification_bare_apa_1hz', 'section44_step_thesis',
-                         'section44_step_tuned', 'table16_10hz_pi_comp_thesis',
-                         'table16_10hz_pi_comp_tuned'], names
-        # The exit status is the checks' verdict (the thesis profile at 10 Hz PI + comp.
-        # misses its x1.5 band on this plant, docs/campaign.md section 0).
+        assert names == ['identification_bare_apa_1hz', 'identification_assembly_1hz',
+                         'section44_step_thesis', 'section44_step_tuned',
+                         'table16_10hz_pi_comp_thesis', 'table16_10hz_pi_comp_tuned'], names
+        # The exit status is the checks' verdict.
         assert code == (experiment.EXIT_OK if s['passed'] else experiment.EXIT_CHECK_FAILED)
         runs = {r['scenario']: r for r in s['runs']}
         assert runs['identification_bare_apa_1hz']['passed']
-        # The compensator is identify's fit to the bare-APA run, never the plant's own
-        # (mounted) set: A within 1 % of Table 12, the assembly's 1.6 x that.
-        comp = s['identified_compensator']['values']
+        assert runs['identification_assembly_1hz']['passed']
+        # The thesis profile's compensator is identify's fit to the bare-APA run, never the
+        # plant's own (mounted) set: A within 1 % of Table 12, the assembly's 1.6 x that.
+        idents = s['identified_compensators']
+        comp = idents['bare_apa']['values']
         assert comp['bouc_wen_A'] == pytest.approx(PlantParams().bouc_wen.A, rel=0.01)
         assert comp['bouc_wen_A'] * 1.5 < mounted.A
-        with open(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'report.json')) as f:
-            report = json.load(f)
-        assert report['profile'] == 'tuned' and report['compensator'] == comp
+        # The tuned profile's is identify's fit to the mounted assembly's open-loop bag: it
+        # sees the mounted stack through the flapper's play (A within 2 %, not its value).
+        tuned_comp = idents['assembly']['values']
+        assert tuned_comp['bouc_wen_A'] == pytest.approx(mounted.A, rel=0.02)
+        assert tuned_comp['bouc_wen_A'] != mounted.A
+        for profile, want in (('thesis', comp), ('tuned', tuned_comp)):
+            with open(os.path.join(d, f'table16_10hz_pi_comp_{profile}', 'report.json')) as f:
+                report = json.load(f)
+            assert report['profile'] == profile and report['compensator'] == want
         # Table 16 test 6, thesis profile, read the thesis's way: in issue 18's band of
         # x1.5 around the thesis's 2 % (simulate: 2.93 %).
         th = runs['table16_10hz_pi_comp_thesis']
         assert th['profile'] == 'thesis' and th['passed']
         assert th['figures'][0]['ours'] == pytest.approx(th['hysteresis_thesis_percent'])
         assert 2.0 / 1.5 <= th['hysteresis_thesis_percent'] <= 2.0 * 1.5
-        # Tuned: above the thesis's 2 % (simulate: 3.16 % binned, Table 5's 3 % missed
-        # too): tune's Table 7 gains have the thesis's integral gain, and the residual is
-        # the bare-APA compensator on the mounted stack (docs/campaign.md section 0).
+        # Tuned: at or below the thesis's 2 % (simulate: 1.41 % binned): the compensator
+        # and gains fitted to the mounted assembly leave the flapper's play (1.07 %) and
+        # 0.38 % at the gauge (docs/campaign.md section 0).
         hys = runs['table16_10hz_pi_comp_tuned']['figures'][0]
-        assert hys['metric'] == 'hysteresis_percent' and 2.0 < hys['ours'] < 3.5
+        assert hys['metric'] == 'hysteresis_percent' and 1.0 < hys['ours'] <= 2.0
+        assert runs['table16_10hz_pi_comp_tuned']['passed']
         # Table 7 on the step, tuned: every check passed (rise < 2 ms, settling < 5 ms).
         step = {c['metric']: c for c in runs['section44_step_tuned']['checks']}
         assert step['rise_time_s']['measured'] < 2e-3
@@ -139,6 +148,9 @@ def test_every_scenario_file_is_valid_and_says_what_it_reproduces():
      'analysis: {kind: cycles, gauge: 1}\n', 'analysis.gauge: expected true or false'),
     ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\nnodes: {}\n'
      'analysis: {kind: step, gauge: true}\n', 'analysis.gauge: needs analysis.kind cycles'),
+    ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\nnodes: {}\n'
+     'analysis: {kind: cycles}\ntuned_model: flapper\n',
+     "tuned_model: expected one of bare_apa, assembly, got 'flapper'"),
 ])
 def test_bad_scenario_files_fail_before_anything_starts(tmp_path, capsys, text, expected):
     path = tmp_path / 'bad.yaml'

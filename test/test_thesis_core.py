@@ -241,6 +241,61 @@ def test_compensator_helps_the_pi_most_at_10hz():
     assert cut(10.0) > cut(1.0) > 1.0
 
 
+@functools.lru_cache(maxsize=None)
+def _assembly_identified():
+    """The tuned profile's compensator (issue 18): identify on the mounted assembly.
+
+    As the campaign's identification_assembly_1hz run: the default plant open loop, the
+    0-150 V 1 Hz triangle of Table 12's fit (Section 3.4.5), the laser at the nozzle
+    point on its 1 kHz instants, fitted at the design stroke gain.
+    """
+    from piezo_flapper_ros.core import identification as ident
+    ref = signals.Triangle(amplitude=75.0, offset=75.0, frequency_hz=1.0, cycles=3, unit='V')
+    rec = loop.simulate(ref, thesis.LASER_RATE_HZ, 'open_loop')
+    keep = ident.sensor_instants(rec.t, thesis.LASER_RATE_HZ)
+    run = ident.Run(rec.t[keep], rec.v_piezo[keep], rec.laser[keep], label='id',
+                    kind='triangle', frequency_hz=1.0)
+    return ident.fit_bouc_wen([run], PlantParams().stroke_gain).params
+
+
+def _tuned_10hz(mode, compensator):
+    from piezo_flapper_ros import scenario
+    gains = PIGains(**scenario.TUNED_GAINS['assembly'][RATE])
+    ref = signals.Sine(amplitude=thesis.CLOSED_LOOP_STROKE_M / 2,
+                       offset=thesis.CLOSED_LOOP_STROKE_M / 2, frequency_hz=10.0,
+                       cycles=thesis.CYCLES)
+    rec = loop.simulate(ref, RATE, mode, gains=gains, compensator_params=compensator)
+    gauge = metrics.hysteresis_per_cycle(rec.t[::GRID], rec.reference[::GRID],
+                                         rec.strain_gauge[::GRID], ref.period)
+    return (metrics.inner_mean(_laser_hysteresis(rec, ref.period)),
+            metrics.inner_mean(gauge))
+
+
+@pytest.mark.parametrize('mode, column', [('pi', 0), ('pi_feedforward', 1)])
+def test_table16_10hz_tuned_profile_is_at_or_below_the_thesis(mode, column):
+    """The tuned profile at 10 Hz on the default plant (binned reading, as the campaign).
+
+    Table 16 test 5 / 6: 7 % PI, 2 % PI + compensator; issue 18's goal for the tuned
+    profile is at or below it. Measured: 6.47 / 1.41 % (laser), 5.26 / 0.38 % (gauge).
+    Both the compensator and the gains are fitted to the mounted assembly (`identify` on
+    its open-loop triangle, `tune` on that model): with the bare-APA model they read
+    8.10 / 3.16 %. The 10 Hz PI figure is set by the integral gain (the loop's lag and
+    the stack loop it leaves), which the gain margin over the stack's slopes limits.
+    """
+    comp = _assembly_identified() if mode == 'pi_feedforward' else None
+    laser, gauge = _tuned_10hz(mode, comp)
+    assert laser <= thesis.TABLE16[10.0][column]
+    if mode == 'pi_feedforward':
+        assert laser < thesis.SPEC_HYSTERESIS_PERCENT            # Table 5: 3 %
+        # What is left at the laser is the flapper's play after the gauge, 2 x 0.08 um of
+        # 15 um = 1.07 % (docs/model.md section 9): the loop leaves under 0.5 % at the gauge.
+        assert gauge < 0.5
+        play = 2 * PlantParams().flapper_hysteresis_m / thesis.CLOSED_LOOP_STROKE_M * 100
+        assert laser - gauge == pytest.approx(play, abs=0.15)
+        # The bare-APA compensator with the same gains leaves the mounted stack's residual.
+        assert _tuned_10hz(mode, BoucWenParams())[0] > thesis.TABLE16[10.0][column]
+
+
 @pytest.mark.slow
 def test_sensor_noise_in_the_loop_dithers_the_bouc_wen_state_away():
     # A known property of this model, not a thesis figure (docs/model.md, "Dither"): the

@@ -249,24 +249,36 @@ def test_tuned_gains_set_live_make_the_recorded_step_meet_table7(tmp_path):
 
 
 @pytest.mark.slow
-def test_campaign_tuned_profile_is_tune_on_the_identified_model():
-    # Issue 18: the campaign's `tuned` gains (scenario.TUNED_GAINS) are what `tune` gives
-    # on the identified model: the bare-APA stack fitted to identification_bare_apa_1hz
-    # (the campaign's first run; the graph reproduces this core run to the bit) on the
-    # design assembly (tune.load_model's neutral assembly terms). Re-run at 10 kHz.
+@pytest.mark.parametrize('model', ['bare_apa', 'assembly'])
+def test_campaign_tuned_profile_is_tune_on_the_identified_model(model):
+    # Issue 18: the campaign's `tuned` gains (scenario.TUNED_GAINS[model]) are what `tune`
+    # gives on the identified model: the stack fitted to the identification run of that
+    # model (identification_bare_apa_1hz: the bare APA, stroke gain 1;
+    # identification_assembly_1hz: the mounted assembly, the laser at the nozzle, the
+    # design stroke gain; the graph reproduces these core runs to the bit) on the design
+    # assembly (tune.load_model's neutral assembly terms). Re-run at 10 kHz.
     from piezo_flapper_ros import scenario as scn
-    bare = replace(PlantParams(), flapper_mounted=False)
+    bare = model == 'bare_apa'
+    plant = replace(PlantParams(), flapper_mounted=not bare)
     ref = make_reference('triangle', amplitude=75.0, offset=75.0, frequency_hz=1.0,
                          cycles=3, unit='V')
-    rec = simulate(ref, 1000.0, 'open_loop', bare)
+    rec = simulate(ref, 1000.0, 'open_loop', plant)
     keep = ident.sensor_instants(rec.t, 1000.0)
     run = ident.Run(rec.t[keep], rec.v_piezo[keep], rec.laser[keep], label='id',
                     kind='triangle', frequency_hz=1.0)
-    fitted = ident.fit_bouc_wen([run], 1.0).params
-    # The fit recovers the bare APA's Table 12 set (Section 3.4.5) within 1 %.
-    assert fitted.A == pytest.approx(PlantParams().bouc_wen.A, rel=0.01)
-    model = replace(thesis_model(), bouc_wen=fitted)
-    got = tuning.tune(model, RATE).gains
-    want = scn.TUNED_GAINS[RATE]
+    fitted = ident.fit_bouc_wen([run], 1.0 if bare else PlantParams().stroke_gain).params
+    # The bare-APA fit recovers Table 12 within 1 % (Section 3.4.5); the assembly's sees
+    # the mounted stack, whose A is 1.6 x that (docs/model.md section 9), through the
+    # flapper's play: within 2 %, never the bare APA's set.
+    want_a = plant.mounted_bouc_wen.A
+    assert fitted.A == pytest.approx(want_a, rel=0.01 if bare else 0.02)
+    model_params_ = replace(thesis_model(), bouc_wen=fitted)
+    got = tuning.tune(model_params_, RATE)
+    assert got.feasible, got.message
+    want = scn.TUNED_GAINS[model][RATE]
     for k in ('kp', 'ki', 'tracking_time_constant'):
-        assert getattr(got, k) == pytest.approx(want[k], rel=1e-6), k
+        assert getattr(got.gains, k) == pytest.approx(want[k], rel=1e-6), k
+    if not bare:
+        # The mounted loop's smaller slope (d - A) lets the same margins take a larger
+        # integral gain than the bare APA's model: 6.64e9 against 5.11e9 V/(m s).
+        assert want['ki'] > 1.2 * scn.TUNED_GAINS['bare_apa'][RATE]['ki']

@@ -13,6 +13,9 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
 thesis:
   hysteresis_percent: 2.0
 profiles: [tuned]
+# The bare APA's identified model (compensator and tuned gains): this rate-dependent plant has
+# the bare APA's stack (docs/beyond_thesis_plant.md), and issue 10's fixed setup is the thesis's.
+tuned_model: bare_apa
 control_rate_hz: 10000.0
 quick: true
 nodes:

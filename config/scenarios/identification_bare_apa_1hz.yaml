@@ -1,18 +1,20 @@
-# Section 3.4.5 / Table 12: the identification run the campaign's compensator comes from
+# Section 3.4.5 / Table 12: the identification run the thesis profile's compensator comes from
 # The bare APA (flapper not mounted: no flapper load, the laser on the APA tip) driven open loop
 # with a 0-150 V triangle at 1 Hz, the test Table 12 was fitted on. The campaign runs it first and
 # fits the compensator's Bouc-Wen set to its bag with `identify` (stroke gain 1: the laser sees
-# the free stroke); every other run's compensator gets that set, never the plant's own
-# parameters (issue 18). As a Table 15 point (the bare APA at 1 Hz) its hysteresis must lie in
-# Table 15's band.
+# the free stroke); the compensator of every thesis-profile run (and of the tuned runs whose
+# tuned_model is bare_apa) gets that set, never the plant's own parameters (issue 18); the tuned
+# profile's default model comes from identification_assembly_1hz. As a Table 15 point (the bare
+# APA at 1 Hz) its hysteresis must lie in Table 15's band.
 name: identification_bare_apa_1hz
 reproduces: Section 3.4.5 / Table 12 identification run (bare APA, 1 Hz triangle)
 description: 'The bare APA (flapper not mounted) driven open loop with a 0-150 V triangle at 1 Hz,
-  the test Table 12 was fitted on. The campaign fits the compensator of every other run to this
+  the test Table 12 was fitted on. The campaign fits the thesis profile''s compensator to this
   bag with identify (stroke gain 1), so no compensator holds the plant''s own parameters.'
 thesis:
   hysteresis_percent: 13.84
 identifies: true
+identified_model: bare_apa
 control_rate_hz: 1000.0
 quick: true
 nodes:
