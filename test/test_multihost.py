@@ -28,7 +28,7 @@ import pytest
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.netns import Hosts, unavailable
+from netns import Hosts, unavailable
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)
@@ -250,7 +250,7 @@ socket.create_connection(('{}', 7413), timeout=10.0).sendall(b'hello from a')
 
 
 def test_hosts_tear_down_and_clean_a_crashed_runs_leftovers():
-    from piezo_flapper_ros import netns
+    import netns
     # A creator that no longer runs: a finished child's pid.
     child = subprocess.Popen(['true'])
     child.wait(10.0)
