@@ -99,13 +99,18 @@ def _specs(node):
 
 
 class _Declared:
-    # What Check.finish reads of a node: its name and its declared parameters.
+    # What Check.finish reads of a node: its name and its declared parameters (rclpy's
+    # public Node.list_parameters, which answers with a ListParametersResult).
     def __init__(self, node, specs):
         self._fq = f'/{node}'
-        self._parameters = {s.name: s.default for s in specs}
+        self._names = [s.name for s in specs]
 
     def get_fully_qualified_name(self):
         return self._fq
+
+    def list_parameters(self, prefixes, depth):
+        from rcl_interfaces.msg import ListParametersResult
+        return ListParametersResult(names=list(self._names))
 
 
 def _check_in_process(path, node):

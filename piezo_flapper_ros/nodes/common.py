@@ -13,6 +13,7 @@ import math
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
+from rclpy.context import Context
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
@@ -98,9 +99,19 @@ class ParameterSet:
 
     validate(merged: dict) -> str (a reason to refuse, '' to accept);
     apply(changed: dict) -> None, called after the values are stored.
+    check: a params_file.Check the specs' values in the node's --params-file files are
+    checked against before they are declared (rclpy would refuse a wrong type or range
+    without naming the file); None takes the one of the node's context (CheckedContext),
+    if any.
     """
 
-    def __init__(self, node, specs, validate=None, apply=None):
+    def __init__(self, node, specs, validate=None, apply=None, check=None):
+        if check is None:
+            check = getattr(node.context, 'params_check', None)
+        if check is not None:
+            # A refused file ends construction half way: run_node then leaves without
+            # rclpy's teardown (tearing a half-built node down crashed the process).
+            check.check_specs(node.get_fully_qualified_name(), list(specs))
         self.node = node
         self.specs = {s.name: s for s in specs}
         self._validate = validate
@@ -464,6 +475,18 @@ def make_executor(context=None):
     return LeanExecutor(context=context)
 
 
+class CheckedContext(Context):
+    """A context carrying the parameter-file check of the arguments it is initialised with.
+
+    Every ParameterSet of a node built in it checks its specs against those files; a
+    node built in another context (graph.py's, a test's) is not checked.
+    """
+
+    def __init__(self, params_check):
+        super().__init__()
+        self.params_check = params_check
+
+
 def run_node(node_cls, args=None):
     """Run a node as main(): init, spin, shut down cleanly on Ctrl-C or SIGTERM.
 
@@ -486,8 +509,9 @@ def run_node(node_cls, args=None):
         label = os.path.splitext(os.path.basename(sys.argv[0]))[0]
     signals = ShutdownSignals()
     try:
-        check = Check(sys.argv if args is None else args)
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        context = CheckedContext(Check(sys.argv if args is None else args))
+        rclpy.init(args=args, context=context,
+                   signal_handler_options=SignalHandlerOptions.NO)
     except ParamsFileError as e:
         print(f'{label}: {e}', file=sys.stderr)
         sys.exit(2)
@@ -497,11 +521,10 @@ def run_node(node_cls, args=None):
     node = executor = None
     spinning = False
     try:
-        with check.constructing():
-            node = node_cls()
-        check.finish(node)
+        node = node_cls(context=context)
+        context.params_check.finish(node)
         signals.attach(node)
-        executor = make_executor()
+        executor = make_executor(context)
         executor.add_node(node)
         spinning = True
         signals.spin(executor)
@@ -527,5 +550,5 @@ def run_node(node_cls, args=None):
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
+        rclpy.try_shutdown(context=context)
         signals.close()

@@ -19,7 +19,6 @@ spellings) is a bool, then C strtol (base 0: 010 is 8), then strtod (1e3 and nan
 doubles), else a string.
 """
 
-import contextlib
 import difflib
 import math
 import re
@@ -288,10 +287,10 @@ def _unknown(entry, fq_name, known):
 class Check:
     """The parameter files of one node process, loaded and then checked at construction.
 
-    Check(argv) loads every --params-file (raising ParamsFileError); around the node's
-    construction, `with check.constructing():` checks the values of each ParameterSet's
-    specs before they are declared (rclpy would raise on a wrong type or range with no
-    word of the file), and check.finish(node) then refuses keys the node never declared.
+    Check(argv) loads every --params-file (raising ParamsFileError); each ParameterSet
+    given it (common.ParameterSet's `check`, run_node's CheckedContext) calls check_specs
+    before it declares its specs (rclpy would raise on a wrong type or range with no word
+    of the file), and check.finish(node) then refuses keys the node never declared.
     """
 
     def __init__(self, argv):
@@ -314,32 +313,15 @@ class Check:
     def finish(self, node):
         """Raise ParamsFileError for a key of an applying section that node never declared."""
         fq_name = node.get_fully_qualified_name()
-        known = set(self.specs) | set(BUILTIN_PARAMETERS) | set(node._parameters)
+        # Depth 0 is ListParameters' DEPTH_RECURSIVE: every declared name, nested ones too.
+        declared = node.list_parameters([], 0).names
+        known = set(self.specs) | set(BUILTIN_PARAMETERS) | set(declared)
         problems = [_unknown(e, fq_name, known) for e in self.entries(fq_name)
                     if e.name not in known]
         builtin = [f'{e.where()}: {p}' for e in self.entries(fq_name)
                    if e.name in BUILTIN_PARAMETERS and e.name not in self.specs
                    for p in [check_value(_Builtin(BUILTIN_PARAMETERS[e.name]), e.value)] if p]
         _raise_first(fq_name, problems + builtin)
-
-    @contextlib.contextmanager
-    def constructing(self):
-        """Check each ParameterSet's specs against the files before it declares them."""
-        from . import common
-        original = common.ParameterSet.__init__
-        check = self
-
-        def checked_init(pset, node, specs, *args, **kwargs):
-            # A refused file ends construction half way: run_node then leaves without
-            # rclpy's teardown (tearing a half-built node down crashed the process).
-            check.check_specs(node.get_fully_qualified_name(), list(specs))
-            original(pset, node, specs, *args, **kwargs)
-
-        common.ParameterSet.__init__ = checked_init
-        try:
-            yield self
-        finally:
-            common.ParameterSet.__init__ = original
 
 
 class _Builtin:
