@@ -17,9 +17,9 @@ from scipy import signal
 
 from piezo_flapper_ros import analyze as cli
 from piezo_flapper_ros.bag import analysis
-from piezo_flapper_ros.bag.analysis import AnalysisError, resolve_settings
 from piezo_flapper_ros.bag.reader import decode_joint_state, encode_joint_state, open_bag
 from piezo_flapper_ros.bag.recorder import write_bag
+from piezo_flapper_ros.bag.settings import AnalysisError, DEFAULT_OUTPUT, resolve_settings
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.metrics import (analyze_cycles, bandwidth_3db_hz,
                                             frequency_response, phase_crossing_hz, step_info)
@@ -425,15 +425,14 @@ def test_quick_chirp_reports_no_resonance_from_outside_its_band(tmp_path):
 # ----------------------------------------------------------------------------- settings
 
 def test_defaults_mirror_the_online_analyzer_node():
+    # The input limits are core/limits.py's for both, so only the copies are compared.
+    from piezo_flapper_ros.bag import settings
     from piezo_flapper_ros.nodes import hysteresis_analyzer as node
     defaults = {p.name: p.default for p in node.SPECS}
-    assert analysis.DEFAULT_INPUT == defaults['input_signal']
-    assert analysis.DEFAULT_OUTPUT == defaults['output_signal']
-    assert analysis.DEFAULT_SAMPLE_RATE_HZ == defaults['sample_rate_hz']
+    assert settings.DEFAULT_INPUT == defaults['input_signal']
+    assert settings.DEFAULT_OUTPUT == defaults['output_signal']
+    assert settings.DEFAULT_SAMPLE_RATE_HZ == defaults['sample_rate_hz']
     assert analysis.ONLINE_FIGURES == node.FIGURES
-    from piezo_flapper_ros.nodes import common
-    assert analysis.MAX_DISPLACEMENT_M == common.MAX_DISPLACEMENT_M
-    assert analysis.MAX_VOLTAGE_V == common.MAX_VOLTAGE_V
 
 
 def test_settings_fall_back_from_run_info_to_snapshot_to_events():
@@ -443,7 +442,7 @@ def test_settings_fall_back_from_run_info_to_snapshot_to_events():
                                  'sample_rate_hz': 0.0}}}
     s = resolve_settings(snapshot)
     assert (s.kind, s.period_s, s.input_signal, s.output_signal, s.sample_rate_hz) == \
-        ('triangle', 0.5, 'drive', analysis.DEFAULT_OUTPUT, 0.0)
+        ('triangle', 0.5, 'drive', DEFAULT_OUTPUT, 0.0)
     assert s.sources['period_s'] == 'run_info.parameters /hysteresis_analyzer'
     # run_info's analysis settings win over the snapshot, overrides over both.
     s = resolve_settings(dict(snapshot, analysis={'period_s': 0.25}), overrides={'kind': 'sine'})

@@ -10,7 +10,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 import numpy as np
 
-from ..core.metrics import _branch_masks
+from ..core.hysteresis import branch_masks
 
 UM = 1e6   # micrometres per metre
 ASC = '#1f77b4'
@@ -53,7 +53,7 @@ def plot_loops(path, loops, unit, input_signal, output_signal, total_cycles):
         if xy.size == 0:
             continue
         x, y = xy[:, 0], xy[:, 1]
-        asc, desc = _branch_masks(x)
+        asc, desc = branch_masks(x)
         for mask, colour, name in ((asc, ASC, 'ascending'), (desc, DESC, 'descending')):
             label = None if labelled else name
             ax.plot(x * sx, np.where(mask, y, np.nan) * UM, color=colour, lw=1.0,

@@ -18,6 +18,7 @@ from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallba
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
+from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V  # noqa: F401 - the nodes' guards
 from ..run_time import RUN_TIME, run_origin_ns as _run_origin_ns
 
 # control_rate_hz = 0 resolves to these, in every node alike (docs/performance.md, real
@@ -160,10 +161,6 @@ class ParameterSet:
             self._apply(changed)
 
 
-# Magnitudes no real signal of this actuator reaches: a value beyond them is refused as
-# data, never passed on (the stroke is tens of um, the amplifier -20...+150 V).
-MAX_DISPLACEMENT_M = 1e-3
-MAX_VOLTAGE_V = 1e3
 # A stamp this far ahead of the node's clock is refused (one bad message must not make
 # every later, correct one look stale). Only until the node knows the plant's time from
 # accepted stamps; then StampBound's lead applies (docs/faults.md, "Stamps ahead").
