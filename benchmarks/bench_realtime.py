@@ -113,7 +113,7 @@ def run(seconds, rate, analyzer, tmp):
     stats = os.path.join(tmp, 'target_stats.json')
     key_file = os.path.join(tmp, 'bridge.key')      # protocol version 2: a shared key
     if not os.path.exists(key_file):
-        from piezo_flapper_ros.bridge.protocol import write_key_file
+        from piezo_flapper_ros.bridge.keys import write_key_file
         write_key_file(key_file)
     target = _popen([sys.executable, '-m', 'piezo_flapper_ros.bridge.target', '--port', '0',
                      '--key-file', key_file,

@@ -47,8 +47,11 @@ def check_file(path, what='file', max_bytes=MAX_TEXT_BYTES):
     return path
 
 
-def read_bytes(path, what='file', limit=MAX_TEXT_BYTES):
-    """Return the bytes of a regular file, at most limit; raise InputError otherwise."""
+def read_bytes(path, what='file', limit=MAX_TEXT_BYTES, private=False):
+    """Return the bytes of a regular file, at most limit; raise InputError otherwise.
+
+    private=True also refuses a file that group or others may access (a key file).
+    """
     check_file(path, what)
     try:
         # Non-blocking: a FIFO swapped in after the check must not hang the open.
@@ -59,6 +62,10 @@ def read_bytes(path, what='file', limit=MAX_TEXT_BYTES):
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise InputError(f'{what} {path}: {_kind(st.st_mode)}, not a regular file')
+        if private and st.st_mode & 0o077:
+            # On the opened descriptor: the file cannot be swapped after the check.
+            raise InputError(f'{what} {path}: mode {stat.S_IMODE(st.st_mode):04o}, group or '
+                             'others may access it (chmod 600)')
         with os.fdopen(fd, 'rb', closefd=False) as f:
             data = f.read(limit + 1)
     except OSError as e:

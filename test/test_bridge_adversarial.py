@@ -22,8 +22,9 @@ import numpy as np
 import pytest
 
 from piezo_flapper_ros.bridge import protocol as P
+from piezo_flapper_ros.bridge.keys import LinkKey, load_key
+from piezo_flapper_ros.bridge.safety import AoCheck
 from piezo_flapper_ros.bridge.target import TargetConfig, TargetEmulator
-from piezo_flapper_ros.nodes.hardware_bridge import AoCheck
 
 # The emulator's tick and watchdog run on the wall clock (one test also runs the SCHED_FIFO
 # loop of test_hardware_bridge.py): none of the suite's own tests beside them. Beside a
@@ -31,8 +32,8 @@ from piezo_flapper_ros.nodes.hardware_bridge import AoCheck
 # commands were still in flight at the end of the third-socket test.
 pytestmark = pytest.mark.alone
 
-KEY = P.LinkKey.generate()
-WRONG = P.LinkKey.generate()        # what an attacker without the key signs with
+KEY = LinkKey.generate()
+WRONG = LinkKey.generate()        # what an attacker without the key signs with
 ADDR = ('127.0.0.1', 40001)
 OTHER = ('127.0.0.1', 40002)
 
@@ -183,7 +184,7 @@ def test_ao_check_names_a_target_applying_what_the_bridge_did_not_send():
 
 
 def test_hostile_drive_values_are_refused_not_clamped_and_do_not_feed_the_watchdog():
-    from piezo_flapper_ros.nodes.hardware_bridge import SafetyGate
+    from piezo_flapper_ros.bridge.safety import SafetyGate
     g = SafetyGate(v_min=-20.0, v_max=150.0, slew_v_per_s=1e5, safe_voltage=0.0,
                    command_timeout_s=0.05, estop_min_m=-1e-5, estop_max_m=1e-5,
                    estop_samples=3, period_s=1e-3)
@@ -209,7 +210,7 @@ def test_hostile_drive_values_are_refused_not_clamped_and_do_not_feed_the_watchd
 
 
 def test_the_bridge_socket_is_connected_to_the_target_and_hears_no_one_else():
-    from piezo_flapper_ros.nodes.hardware_bridge import UdpLink
+    from piezo_flapper_ros.bridge.udp import UdpLink
     target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     target.bind(('127.0.0.1', 0))
     got = []
@@ -559,7 +560,7 @@ def test_bridge_refuses_to_start_without_a_safe_key_file(tmp_path):
     key = tmp_path / 'open.key'
     key.write_text('k' * 64)
     key.chmod(0o644)
-    for path, why in (('', 'no key file given'), (str(tmp_path / 'none'), 'No such file'),
+    for path, why in (('', 'no key file given'), (str(tmp_path / 'none'), 'no such file'),
                       (str(key), 'group or others may access it')):
         pfile = tmp_path / 'p.yaml'
         with open(pfile, 'w') as f:
@@ -638,7 +639,7 @@ class RogueTarget:
 
 def test_bridge_latches_a_fault_when_the_target_applies_what_it_did_not_send(tmp_path):
     hb = _graph_helpers()
-    rogue = RogueTarget(P.load_key(hb._key_file(tmp_path)), hb.RATE)
+    rogue = RogueTarget(load_key(hb._key_file(tmp_path)), hb.RATE)
     client = hb.Client()
     # No controller: the bridge's watchdog sends the safe commands (0 V) the target
     # answers, honestly at first, then reporting 7.5 V (150 V) in force.

@@ -17,10 +17,12 @@ import numpy as np
 import pytest
 
 from piezo_flapper_ros.bridge import protocol as P
+from piezo_flapper_ros.bridge.keys import KeyFileError, LinkKey, load_key
+from piezo_flapper_ros.bridge.safety import ESTOP_WINDOW_M, SafetyGate
+from piezo_flapper_ros.bridge.scaling import Scaling
 from piezo_flapper_ros.bridge.target import FaultInjection, TargetConfig, TargetEmulator
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.plant import Plant
-from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, SafetyGate
 
 finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
 u32 = st.integers(min_value=0, max_value=2**32 - 1)
@@ -28,7 +30,7 @@ u32 = st.integers(min_value=0, max_value=2**32 - 1)
 
 # --------------------------------------------------------------------------- packets
 
-KEY = P.LinkKey(b'example key: never use this one!')     # docs/protocol.md's example key
+KEY = LinkKey(b'example key: never use this one!')     # docs/protocol.md's example key
 
 
 def test_docs_example_command_bytes():
@@ -47,7 +49,7 @@ def test_docs_example_command_bytes():
     sub = hmac.digest(b'example key: never use this one!', b'PFRB v2 host to target', 'sha256')
     assert doc[-32:] == hmac.digest(sub, doc[:-32], 'sha256')
     # 2.25 V at AO0 is 45 V at the piezo with the amplifier's gain 20 (Section 4.2).
-    assert P.Scaling().piezo_from_ao(2.25) == pytest.approx(45.0)
+    assert Scaling().piezo_from_ao(2.25) == pytest.approx(45.0)
 
 
 def test_sizes_are_as_documented():
@@ -99,7 +101,7 @@ def test_every_single_bit_flip_is_refused():
 def test_a_packet_is_authentic_under_its_own_key_and_direction_only():
     data = P.encode(P.Command(seq=1, t_ns=0, answers=0, ao=(1.0,)), KEY, P.HOST)
     with pytest.raises(P.AuthError):
-        P.decode(data, P.LinkKey.generate(), P.HOST)       # another key
+        P.decode(data, LinkKey.generate(), P.HOST)       # another key
     with pytest.raises(P.AuthError):
         P.decode(data, KEY, P.TARGET)                      # reflected back to its sender
 
@@ -151,27 +153,27 @@ def _key_path(tmp_path, content=None, mode=0o600):
 
 
 def test_key_file_is_read_and_refused_when_unsafe(tmp_path):
-    key = P.load_key(_key_path(tmp_path))
+    key = load_key(_key_path(tmp_path))
     # The trailing newline is not part of the key: the same packet tag as b'ab' * 32.
-    assert key.tag(b'x', P.HOST) == P.LinkKey(b'ab' * 32).tag(b'x', P.HOST)
+    assert key.tag(b'x', P.HOST) == LinkKey(b'ab' * 32).tag(b'x', P.HOST)
     assert 'ab' not in repr(key)                    # never printed
     cases = [('', 'no key file given'),
-             (str(tmp_path / 'missing'), 'No such file'),
+             (str(tmp_path / 'missing'), 'no such file'),
              (_key_path(tmp_path, mode=0o640), 'mode 0640'),
              (_key_path(tmp_path, mode=0o604), 'mode 0604'),
              (_key_path(tmp_path, b'short key\n'), 'holds 9 bytes'),
-             (_key_path(tmp_path, b'x' * 5000), 'longer than 4096'),
+             (_key_path(tmp_path, b'x' * 5000), 'more than 4096 bytes'),
              (str(tmp_path), 'not a regular file')]
     for path, why in cases:
-        with pytest.raises(P.KeyFileError, match=why):
-            P.load_key(path)
+        with pytest.raises(KeyFileError, match=why):
+            load_key(path)
     fifo = tmp_path / 'fifo'
     os.mkfifo(fifo, 0o600)
-    with pytest.raises(P.KeyFileError, match='not a regular file'):
-        P.load_key(str(fifo))                       # opened without blocking, refused
+    with pytest.raises(KeyFileError, match='not a regular file'):
+        load_key(str(fifo))                       # opened without blocking, refused
     if os.geteuid() != 0:                           # root reads anything
-        with pytest.raises(P.KeyFileError, match='Permission denied'):
-            P.load_key(_key_path(tmp_path, mode=0o000))
+        with pytest.raises(KeyFileError, match='Permission denied'):
+            load_key(_key_path(tmp_path, mode=0o000))
 
 
 # --------------------------------------------------------------------------- sequences
@@ -224,7 +226,7 @@ def test_tracker_drops_packets_older_than_its_window():
 # --------------------------------------------------------------------------- scaling
 
 def test_scaling_against_the_thesis_modules():
-    s = P.Scaling()
+    s = Scaling()
     # Section 3.6: LA75C takes -1..+7.5 V in for -20..+150 V out, gain 20 (Section 4.2).
     assert s.ao_from_piezo(thesis.AMP_OUTPUT_MIN_V) == pytest.approx(thesis.AMP_INPUT_MIN_V)
     assert s.ao_from_piezo(thesis.AMP_OUTPUT_MAX_V) == pytest.approx(thesis.AMP_INPUT_MAX_V)
@@ -240,7 +242,7 @@ def test_scaling_against_the_thesis_modules():
 
 @given(x=st.floats(-1e-4, 1e-4), y=st.floats(-7e-5, 7e-5), v=st.floats(-20.0, 150.0))
 def test_scaling_round_trip_is_exact_to_rounding(x, y, v):
-    s = P.Scaling()
+    s = Scaling()
     back = s.signals_from_ai(s.ai_from_signals(x, y, v))
     assert back == pytest.approx((x, y, v), rel=1e-12, abs=1e-18)
 
@@ -443,7 +445,7 @@ def test_emulator_samples_are_the_core_plant_under_the_ao_it_applied():
     assert [x.seq for x in s] == list(range(s[0].seq, s[0].seq + len(s)))
     # Sample 0 is the stack at rest (0 V), before any stepping.
     plant = Plant()
-    sc = P.Scaling()
+    sc = Scaling()
     assert sc.signals_from_ai(s[0].ai) == pytest.approx(
         (plant.output.laser, plant.output.strain_gauge, 0.0), abs=1e-15)
     on_time = 0
@@ -510,7 +512,7 @@ def test_emulator_goes_safe_when_the_host_goes_silent():
         _stop(emu, th)
     assert safe is not None and safe.flags & P.FLAG_TARGET_SAFE
     assert safe.counter_dict()['safe_events'] == 1
-    assert emu.ao == pytest.approx(P.Scaling().ao_from_piezo(5.0))
+    assert emu.ao == pytest.approx(Scaling().ao_from_piezo(5.0))
     assert emu.plant.output.v_piezo == pytest.approx(5.0, abs=1e-6)
 
 

@@ -26,6 +26,8 @@ from sensor_msgs.msg import JointState
 import yaml
 
 from piezo_flapper_ros.bridge import protocol as P
+from piezo_flapper_ros.bridge.keys import load_key, write_key_file
+from piezo_flapper_ros.bridge.safety import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.children import die_with_parent
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.compensator import InverseBoucWen
@@ -37,7 +39,6 @@ from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes import pi_controller, reference_generator
 from piezo_flapper_ros.nodes.common import stamp_to_ns
-from piezo_flapper_ros.nodes.hardware_bridge import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
 from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
 from records import spin_until_quiet
@@ -107,7 +108,7 @@ def _key_file(tmp_path):
     """The key the test's target and bridge share (protocol version 2), made once."""
     path = tmp_path / 'bridge.key'
     if not path.exists():
-        P.write_key_file(path)
+        write_key_file(path)
     return path
 
 
@@ -1004,7 +1005,7 @@ def test_target_emulator_node_speaks_the_protocol_and_takes_live_fault_rates(tmp
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(('127.0.0.1', 0))
     sock.settimeout(0.2)
-    host = P.HostEnd(P.load_key(_key_file(tmp_path)))
+    host = P.HostEnd(load_key(_key_file(tmp_path)))
     try:
         assert client.spin_until(
             lambda: ('target_emulator', '/') in client.node.get_node_names_and_namespaces(),

@@ -4,21 +4,17 @@ Every datagram is one packet: a 40-byte header, a payload whose layout depends o
 type, and an HMAC-SHA256 tag of everything before it, under a key both ends read from a
 file (one subkey per direction, so a packet cannot be reflected back to its sender).
 Little-endian throughout. Channel values are float64 in the engineering units of the I/O
-modules (volts at the NI 9264 / NI 9239 terminals); `Scaling` turns them into the SI
-units the ROS side uses. HostEnd and TargetEnd hold each end's session, replay window and
-peer binding, without I/O. No rclpy here: the target emulator and the tests use this
-module on its own.
+modules (volts at the NI 9264 / NI 9239 terminals); scaling.Scaling turns them into the
+SI units the ROS side uses, keys.load_key reads the key. HostEnd and TargetEnd hold
+each end's session, replay window and peer binding, without I/O. No rclpy here: the
+target emulator and the tests use this module on its own.
 """
 
 from dataclasses import dataclass
 import hmac
 import math
-import os
 import secrets
-import stat
 import struct
-
-from ..core import thesis
 
 MAGIC = b'PFRB'
 VERSION = 2
@@ -74,11 +70,6 @@ HEADER_SIZE = _HEADER.size
 TAG_SIZE = 32
 MAX_CHANNELS = 16
 
-# The shared key: at least 256 bits of secret (64 hex digits from `secrets.token_hex(32)`),
-# at most a page, in a file only its owner may read (docs/protocol.md, "Key handling").
-KEY_MIN_BYTES = 32
-KEY_MAX_BYTES = 4096
-
 
 class ProtocolError(ValueError):
     """A datagram that is not a valid packet of this protocol version."""
@@ -94,77 +85,6 @@ class AuthError(ProtocolError):
 
 class ValueRefused(ProtocolError):
     """An authentic packet carrying a non-finite channel value or rate."""
-
-
-class KeyFileError(ValueError):
-    """The key file cannot be used (said in one line)."""
-
-
-class LinkKey:
-    """The shared secret, as one HMAC-SHA256 subkey per direction; never printed."""
-
-    def __init__(self, secret):
-        secret = bytes(secret)
-        if len(secret) < KEY_MIN_BYTES:
-            raise KeyFileError(f'a key needs at least {KEY_MIN_BYTES} bytes, got {len(secret)}')
-        self._sub = (hmac.digest(secret, b'PFRB v2 host to target', 'sha256'),
-                     hmac.digest(secret, b'PFRB v2 target to host', 'sha256'))
-
-    def tag(self, body, sender):
-        return hmac.digest(self._sub[sender], body, 'sha256')
-
-    def __repr__(self):
-        return 'LinkKey(<secret>)'
-
-    @classmethod
-    def generate(cls):
-        """Return a fresh random key (as `secrets.token_hex(32)`, which the docs use)."""
-        return cls(secrets.token_hex(32).encode())
-
-
-def load_key(path):
-    """Read the shared key from `path`; raise KeyFileError saying why it is unusable.
-
-    Refused: no path, a file that is missing, unreadable, not a regular file (a FIFO or
-    device would block or never end), readable or writable by group or others, shorter
-    than KEY_MIN_BYTES or longer than KEY_MAX_BYTES after stripping surrounding
-    whitespace. The checks run on the opened descriptor, so the file cannot be swapped
-    between them.
-    """
-    if not path:
-        raise KeyFileError('no key file given: the link to the target needs a shared key '
-                           '(docs/protocol.md, "Key handling")')
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, 'O_CLOEXEC', 0))
-    except OSError as e:
-        raise KeyFileError(f'key file {path}: {e.strerror}') from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f'key file {path} is not a regular file')
-        if st.st_mode & 0o077:
-            raise KeyFileError(f'key file {path} has mode {stat.S_IMODE(st.st_mode):04o}: '
-                               'group or others may access it (chmod 600)')
-        if st.st_size > KEY_MAX_BYTES:
-            raise KeyFileError(f'key file {path} is longer than {KEY_MAX_BYTES} bytes')
-        secret = os.read(fd, KEY_MAX_BYTES + 1).strip()
-    except OSError as e:
-        raise KeyFileError(f'key file {path}: {e.strerror}') from None
-    finally:
-        os.close(fd)
-    if len(secret) < KEY_MIN_BYTES:
-        raise KeyFileError(f'key file {path} holds {len(secret)} bytes, fewer than the '
-                           f'{KEY_MIN_BYTES} a key needs')
-    return LinkKey(secret)
-
-
-def write_key_file(path):
-    """Create `path` (mode 0600, must not exist) holding a fresh key; return the key."""
-    text = secrets.token_hex(32).encode()
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, 'wb') as f:
-        f.write(text + b'\n')
-    return LinkKey(text)
 
 
 @dataclass
@@ -544,64 +464,3 @@ class SequenceTracker:
         self.lost -= 1
         self.reordered += 1
         return 'reordered'
-
-
-@dataclass(frozen=True)
-class Scaling:
-    """Engineering units on the wire <-> SI units in ROS (docs/protocol.md, "Scaling").
-
-    AO0 (NI 9264, ±10 V) drives the LA75C input: piezo volts = amp_gain × AO volts, and the
-    amplifier accepts −1…+7.5 V (Section 3.6), i.e. −20…+150 V at the piezo. AI0 (NI 9239,
-    ±10 V) reads the ILD2300 laser, AI1 the SG75 strain-gauge conditioner (calibrated to
-    flapper-point metres, like the simulator's strain gauge), AI2 the amplifier's voltage
-    monitor. Each AI channel: volts = offset + gain × value.
-    """
-
-    # Section 4.2/4.3: "voltage amplifier with a gain of 20".
-    amp_gain: float = thesis.AMP_GAIN
-    # ILD2300-2: 2 mm range on a 0-10 V output (5 V/mm), flapper zero at mid-range.
-    laser_gain_v_per_m: float = 10.0 / 2e-3
-    laser_offset_v: float = 5.0
-    # SG75 set so 10 V spans the APA60SM's 82 um free stroke (Table 6), at the flapper point.
-    strain_gauge_gain_v_per_m: float = 10.0 / thesis.APA_FREE_STROKE_M
-    strain_gauge_offset_v: float = 0.0
-    # Amplifier voltage monitor: piezo volts / amp_gain, so 150 V reads 7.5 V.
-    monitor_gain: float = 1.0 / thesis.AMP_GAIN
-    module_range_v: float = 10.0     # NI 9264 / NI 9239: ±10 V
-
-    def problems(self):
-        """Return the reasons this scaling is unusable (empty when fine)."""
-        out = []
-        for name in ('amp_gain', 'laser_gain_v_per_m', 'strain_gauge_gain_v_per_m',
-                     'monitor_gain', 'module_range_v'):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0.0):
-                out.append(f'{name} must be a positive finite number')
-        for name in ('laser_offset_v', 'strain_gauge_offset_v'):
-            if not math.isfinite(getattr(self, name)):
-                out.append(f'{name} must be finite')
-        return out
-
-    def clip(self, volts):
-        """Clip to the ±10 V module range, as the modules do."""
-        r = self.module_range_v
-        return min(max(volts, -r), r)
-
-    def ao_from_piezo(self, v_piezo):
-        return self.clip(v_piezo / self.amp_gain)
-
-    def piezo_from_ao(self, ao):
-        return ao * self.amp_gain
-
-    def ai_from_signals(self, laser_m, strain_gauge_m, v_piezo):
-        """AI volts (AI_CHANNELS order) for the given physical values, clipped to ±10 V."""
-        return (self.clip(self.laser_offset_v + self.laser_gain_v_per_m * laser_m),
-                self.clip(self.strain_gauge_offset_v + self.strain_gauge_gain_v_per_m
-                          * strain_gauge_m),
-                self.clip(self.monitor_gain * v_piezo))
-
-    def signals_from_ai(self, ai):
-        """(laser m, strain gauge m, piezo V) from AI volts in AI_CHANNELS order."""
-        return ((ai[0] - self.laser_offset_v) / self.laser_gain_v_per_m,
-                (ai[1] - self.strain_gauge_offset_v) / self.strain_gauge_gain_v_per_m,
-                ai[2] / self.monitor_gain)

@@ -21,10 +21,8 @@ from its first sample on as plant_simulator does.
 """
 
 import argparse
-from dataclasses import dataclass, field
 import json
 import math
-import os
 import random
 import select
 import signal
@@ -34,86 +32,11 @@ import threading
 import time
 
 from . import protocol as P
+from .keys import load_key
+from .realtime import set_realtime_priority
+from .target_config import FaultInjection, MAX_COMMAND_WINDOW, TargetConfig
 from ..core import thesis
 from ..core.plant import Plant, PlantParams
-
-
-MAX_COMMAND_WINDOW = 1000     # samples
-
-
-@dataclass
-class FaultInjection:
-    """Seeded network faults the target adds on its side (probabilities per packet)."""
-
-    drop: float = 0.0            # a sample is not sent
-    duplicate: float = 0.0       # a sample is sent twice
-    reorder: float = 0.0         # a sample is held back and sent after the next one
-    command_drop: float = 0.0    # a received command is thrown away
-    seed: int = 0
-
-    def problems(self):
-        out = []
-        for name in ('drop', 'duplicate', 'reorder', 'command_drop'):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                out.append(f'{name} must be a probability in [0, 1], got {v}')
-        if self.drop + self.duplicate + self.reorder > 1.0:
-            out.append('drop + duplicate + reorder must not exceed 1 (one fault per sample)')
-        return out
-
-
-@dataclass
-class TargetConfig:
-    """Settings of the emulated target (SI units; the scaling is docs/protocol.md's)."""
-
-    host: str = '127.0.0.1'
-    port: int = 15230                 # 0: any free port (see TargetEmulator.port)
-    rate_hz: float = 1000.0
-    safe_voltage: float = 0.0         # V at the piezo, applied when the host goes silent
-    host_timeout_s: float = 0.2       # no packet from the host for this long -> safe
-    heartbeat_period_s: float = 0.05
-    # The newest command answering one of the last N samples is applied at a tick, late if
-    # it does not answer the sample just before (counted late either way). The default
-    # (1000, the most) is plant_simulator's rule: the newest drive received is in force,
-    # however late (the bridge forwards none older than its command_timeout_s). 1: only
-    # a command answering the sample just sent is applied; a later one is dropped and
-    # the last one held, so a controller that falls behind integrates against a plant
-    # that does not get its commands.
-    command_window: int = MAX_COMMAND_WINDOW
-    scaling: P.Scaling = field(default_factory=P.Scaling)
-    faults: FaultInjection = field(default_factory=FaultInjection)
-    record_ticks: bool = False        # keep per-tick (seq, on time, latency) for analysis
-    key: P.LinkKey = None             # the shared key (protocol.load_key); required
-    # The target's own window and slew limit, at the piezo (V, V/s): the amplifier's
-    # -20...+150 V (Section 3.6) and the bridge's default slew limit.
-    v_min: float = thesis.AMP_OUTPUT_MIN_V
-    v_max: float = thesis.AMP_OUTPUT_MAX_V
-    slew_v_per_s: float = 1.0e5
-
-    def problems(self):
-        out = list(self.scaling.problems()) + list(self.faults.problems())
-        if not isinstance(self.key, P.LinkKey):
-            out.append('no shared key (key file) given')
-        if not (thesis.AMP_OUTPUT_MIN_V <= self.v_min < self.v_max
-                <= thesis.AMP_OUTPUT_MAX_V):
-            out.append(f'v_min < v_max must lie in [{thesis.AMP_OUTPUT_MIN_V:g}, '
-                       f'{thesis.AMP_OUTPUT_MAX_V:g}] V, got {self.v_min} and {self.v_max}')
-        elif not self.v_min <= self.safe_voltage <= self.v_max:
-            out.append(f'safe_voltage {self.safe_voltage} V must lie in [v_min, v_max]')
-        if not 1.0 <= self.slew_v_per_s <= thesis.AMP_SLEW_V_PER_S:
-            out.append(f'slew limit must be in [1, {thesis.AMP_SLEW_V_PER_S:g}] V/s, got '
-                       f'{self.slew_v_per_s}')
-        if not 1.0 <= self.rate_hz <= 1e5:
-            out.append(f'rate_hz must be in [1, 1e5] Hz, got {self.rate_hz}')
-        if not 0 <= self.port <= 65535:
-            out.append(f'port must be in [0, 65535], got {self.port}')
-        if not 1 <= self.command_window <= MAX_COMMAND_WINDOW:
-            out.append(f'command_window must be in [1, {MAX_COMMAND_WINDOW}] samples, got '
-                       f'{self.command_window}')
-        for name in ('host_timeout_s', 'heartbeat_period_s'):
-            if not getattr(self, name) > 0.0:
-                out.append(f'{name} must be > 0')
-        return out
 
 
 class TargetEmulator:
@@ -501,23 +424,6 @@ class TargetEmulator:
             self.config.faults = faults
 
 
-def set_realtime_priority(priority):
-    """Put every thread of this process under SCHED_FIFO at `priority` (Linux).
-
-    Returns '' on success, else the reason (not permitted, not Linux): the caller runs on
-    under the normal scheduler and says so. A thread created later inherits it.
-    """
-    if priority <= 0:
-        return ''
-    try:
-        param = os.sched_param(int(priority))
-        for tid in os.listdir('/proc/self/task'):
-            os.sched_setscheduler(int(tid), os.SCHED_FIFO, param)
-    except (AttributeError, OSError) as e:
-        return f'SCHED_FIFO {priority} refused: {getattr(e, "strerror", None) or e}'
-    return ''
-
-
 def build_parser():
     p = argparse.ArgumentParser(
         prog='target_emulator',
@@ -574,7 +480,7 @@ def config_from_args(args):
     cfg = TargetConfig(host=args.host, port=args.port, rate_hz=args.rate,
                        safe_voltage=args.safe_voltage, host_timeout_s=args.host_timeout,
                        command_window=args.command_window, faults=faults,
-                       record_ticks=args.record_ticks, key=P.load_key(args.key_file),
+                       record_ticks=args.record_ticks, key=load_key(args.key_file),
                        v_min=args.v_min, v_max=args.v_max, slew_v_per_s=args.slew_limit)
     return cfg, replace(PlantParams(), seed=args.seed, internal_rate_hz=args.internal_rate)
 

@@ -16,8 +16,9 @@ the socket is connected to the target and bound to the one interface that routes
 so nothing from another address is read (docs/protocol.md, "Threat model"). Each sample
 reports the AO the target holds; one that is not what the bridge sent latches a fault.
 
-Safety is enforced here whatever the controller sends (SafetyGate): the drive is clamped
-to the amplifier's −20…+150 V and to [v_min, v_max], slew-limited, replaced by a ramp to
+Safety is enforced here whatever the controller sends (bridge/safety.py's SafetyGate; the
+I/O back-ends are bridge/udp.py and bridge/daqmx.py): the drive is clamped to the
+amplifier's −20…+150 V and to [v_min, v_max], slew-limited, replaced by a ramp to
 safe_voltage when no fresh drive came within command_timeout_s, and an emergency stop
 latches when the displacement leaves [estop_min_m, estop_max_m]; only `estop_reset`
 (or the ~/reset_estop Trigger service, where std_srvs is installed) clears it.
@@ -25,7 +26,6 @@ latches when the displacement leaves [estop_min_m, estop_max_m]; only `estop_res
 
 import collections
 import math
-import socket
 import threading
 import time
 
@@ -36,22 +36,21 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from .common import (LOCKSTEP_QOS, lockstep_publisher, MAX_VOLTAGE_V, ns_to_stamp, Param,
-                     ParameterSet, run_node, RUN_TIME)
+from .common import (LOCKSTEP_QOS, lockstep_publisher, ns_to_stamp, Param, ParameterSet,
+                     run_node, RUN_TIME)
 from ..bag.reader import decode_joint_state, encode_joint_state, joint_state_entry
 from ..bridge import protocol as P
-from ..bridge.target import set_realtime_priority
+from ..bridge.daqmx import DaqmxLink
+from ..bridge.keys import load_key
+from ..bridge.realtime import set_realtime_priority
+from ..bridge.safety import AoCheck, drive_plausible, ESTOP_WINDOW_M, gate_from
+from ..bridge.scaling import Scaling, scaling_from
+from ..bridge.udp import UdpLink
 from ..core import thesis
 
 BACKENDS = ('udp', 'nidaqmx')
-# The default e-stop window: Table 5's +-15 um stroke plus the 10 % overshoot Table 7
-# allows a loop that meets the spec, i.e. +-16.5 um. A 0-15 um run (Table 16) uses the
-# whole + half of the stroke and its PI tracking error and laser noise take the laser to
-# ~15.1 um (core loop at 500 Hz): inside, with 1.4 um to spare; a loop that overshoots
-# the full stroke by more than Table 7 allows is stopped.
-ESTOP_WINDOW_M = thesis.SPEC_STROKE_M * (1.0 + thesis.SPEC_OVERSHOOT_PERCENT / 100.0)
 _MEAS_NAMES = ('strain_gauge', 'laser', RUN_TIME)
-_S = P.Scaling()
+_S = Scaling()
 
 SPECS = [
     Param('backend', 'udp', "I/O behind the bridge: 'udp' (real-time target, docs/protocol.md) "
@@ -129,464 +128,6 @@ SPECS = [
 ]
 
 
-class BackendUnavailable(ValueError):
-    """The chosen I/O backend cannot run on this host (said in one sentence)."""
-
-
-# --------------------------------------------------------------------------- safety
-
-# Over the first START_GRACE_S of a stream, the watchdog and the staleness limit are this
-# long instead of command_timeout_s: a cold graph's first round trips are slow (its
-# nodes' first messages: the first drive came 50-160 ms after the first sample on this
-# machine at 500 Hz, and the controller then lags by tens of ms for a while), and a
-# watchdog that fired then would override, with safe commands, the very drives the
-# controller is catching up with, while its PI winds up. The stack is at rest then.
-START_GRACE_S = 1.0
-
-
-def drive_plausible(value):
-    """Whether a drive (piezo V) is data at all: finite and within +-MAX_VOLTAGE_V."""
-    return math.isfinite(value) and abs(value) <= MAX_VOLTAGE_V
-
-
-class SafetyGate:
-    """Decide, per sample and per drive, what may reach the amplifier (no ROS, no I/O).
-
-    All voltages are at the piezo. A command answering sample k replaces, at tick k + 1,
-    the AO the target reported in force over tick k (`applied`): every value let through
-    is within [lo, hi] and at most slew × period from `applied`, so the amplifier input
-    never steps faster than the limit, whatever the controller sends or how many of its
-    commands were late. Time is counted in samples (the target's clock): the watchdog
-    fires at the first sample more than command_timeout_s after the newest sample a
-    drive answered, and a drive answering a sample older than that is not fresh; both
-    limits are START_GRACE_S over the first START_GRACE_S of a stream.
-    """
-
-    def __init__(self, v_min, v_max, slew_v_per_s, safe_voltage, command_timeout_s,
-                 estop_min_m, estop_max_m, estop_samples, period_s):
-        self.period_s = period_s
-        self.configure(v_min, v_max, slew_v_per_s, safe_voltage, command_timeout_s,
-                       estop_min_m, estop_max_m, estop_samples)
-        self.applied = self.safe_voltage
-        self.last = self.safe_voltage
-        self.newest = None           # newest sample seen
-        self.fresh = None            # newest sample a drive answered
-        self.begin = None            # the stream's first sample
-        self.estop = ''              # reason, while latched
-        self.watchdog = False
-        self.fired = {}              # 'watchdog' / 'estop' -> sample index it last fired at
-        self._outside = 0
-        self.counts = {'rejected_commands': 0, 'clamped_commands': 0,
-                       'slew_limited_commands': 0, 'timeouts': 0, 'estops': 0,
-                       'ignored_commands': 0, 'stale_commands': 0, 'ao_mismatches': 0}
-
-    def configure(self, v_min, v_max, slew_v_per_s, safe_voltage, command_timeout_s,
-                  estop_min_m, estop_max_m, estop_samples):
-        self.lo = max(v_min, thesis.AMP_OUTPUT_MIN_V)
-        self.hi = min(v_max, thesis.AMP_OUTPUT_MAX_V)
-        self.slew = slew_v_per_s
-        self.safe_voltage = min(max(safe_voltage, self.lo), self.hi)
-        self.command_timeout_s = command_timeout_s
-        self.timeout_samples = max(1, int(round(command_timeout_s / self.period_s)))
-        self.grace_samples = max(self.timeout_samples,
-                                 int(round(START_GRACE_S / self.period_s)))
-        self.estop_min = estop_min_m
-        self.estop_max = estop_max_m
-        self.estop_samples = int(estop_samples)
-
-    def start(self, seq, applied_v):
-        """Begin a stream at sample seq with this AO in force (watchdog: START_GRACE_S)."""
-        self.fired = {}
-        self._applied(applied_v)
-        self.last = self.applied
-        self.newest = self.begin = seq
-        self.fresh = None
-        self.watchdog = False
-
-    def _applied(self, applied_v):
-        if math.isfinite(applied_v):
-            self.applied = applied_v
-
-    @property
-    def fault(self):
-        if self.estop:
-            return self.estop
-        return 'command timeout: driving to safe_voltage' if self.watchdog else ''
-
-    def _let_through(self, value):
-        """Slew-limit from the AO in force, then clamp to the window (the window wins).
-
-        Only an AO in force outside the window (tightened live, or found so at the start
-        of a stream) is brought back faster than the slew limit, in one step.
-        """
-        room = self.slew * self.period_s
-        v = min(max(value, self.applied - room), self.applied + room)
-        if v != value:
-            self.counts['slew_limited_commands'] += 1
-        w = min(max(v, self.lo), self.hi)
-        if w != v:
-            self.counts['clamped_commands'] += 1
-        self.last = w
-        return w
-
-    def on_sample(self, seq, displacement_m, applied_v):
-        """Check the window and the watchdog; return the safe drive to send now, or None.
-
-        seq: the sample's sequence number, counted from the stream start (no wrap);
-        applied_v: the AO (as piezo volts) the sample reports in force over its tick.
-        """
-        self._applied(applied_v)
-        self.newest = seq
-        if not self.estop:
-            inside = math.isfinite(displacement_m) and \
-                self.estop_min <= displacement_m <= self.estop_max
-            self._outside = 0 if inside else self._outside + 1
-            if self._outside >= self.estop_samples:
-                self.counts['estops'] += 1
-                self.fired['estop'] = seq
-                self.estop = (f'emergency stop: displacement {displacement_m * 1e6:.3f} um '
-                              f'outside [{self.estop_min * 1e6:.3f}, '
-                              f'{self.estop_max * 1e6:.3f}] um')
-        since = self.fresh if self.fresh is not None else self.begin
-        silent = since is not None and seq - since > self._limit(seq)
-        if silent and not self.watchdog:
-            self.watchdog = True
-            self.counts['timeouts'] += 1
-            self.fired['watchdog'] = seq
-            if self.fresh is not None:
-                self.fired['watchdog_answered'] = self.fresh
-        if self.estop or self.watchdog:
-            return self._let_through(self.safe_voltage)
-        return None
-
-    def _limit(self, seq):
-        """Return how many samples a drive may lag (command_timeout_s; early: the grace)."""
-        early = self.begin is not None and seq - self.begin <= self.grace_samples
-        return self.grace_samples if early else self.timeout_samples
-
-    def on_drive(self, seq, value):
-        """Return what may be sent for the controller's drive answering sample seq, or None.
-
-        A drive answering a sample more than command_timeout_s older than the newest is
-        returned as None too (counted stale): a controller that lags that far is not
-        controlling, and does not hold the watchdog off. A value no drive of this stack
-        can mean (non-finite, or beyond common.MAX_VOLTAGE_V) is refused, not clamped.
-        """
-        if not drive_plausible(value):
-            self.counts['rejected_commands'] += 1
-            return None
-        if self.newest is not None and self.newest - seq > self._limit(self.newest):
-            self.counts['stale_commands'] += 1
-            return None
-        self.fresh = seq if self.fresh is None else max(self.fresh, seq)
-        self.watchdog = False
-        if self.estop:
-            self.counts['ignored_commands'] += 1
-            return None
-        return self._let_through(value)
-
-    def latch(self, reason, kind):
-        """Latch a fault like the emergency stop (safe ramp until estop_reset), counted."""
-        self.counts[kind] = self.counts.get(kind, 0) + 1
-        if not self.estop:
-            self.estop = reason
-            if self.newest is not None:
-                self.fired[kind] = self.newest
-
-    def reset_estop(self):
-        """Clear a latched emergency stop; return whether one was latched."""
-        was = bool(self.estop)
-        self.estop = ''
-        self._outside = 0
-        return was
-
-
-class AoCheck:
-    """Hold the AO each sample reports in force against what the bridge sent (no I/O).
-
-    A sample's AO must be one the bridge sent for the sample it answers (1e-9 V: the wire
-    carries float64 exactly), or, flagged slew-limited by the target, lie between the AO
-    before it and such a command. Before the stream's first command it is the target's
-    own (its safe voltage). Anything else is a target that applies what nobody asked for.
-    """
-
-    TOL_V = 1e-9
-
-    def __init__(self):
-        self.clear()
-
-    def clear(self):
-        self._sent = {}         # sample seq answered -> AO volts sent for it
-        self._prev = None       # (seq, AO) of the newest sample checked
-
-    def sent(self, answers, ao):
-        self._sent.setdefault(answers, set()).add(ao)
-        if len(self._sent) > 8192:
-            self._sent = {a: v for a, v in self._sent.items()
-                          if 0 <= P.seq_diff(answers, a) < 4096}
-
-    def check(self, s):
-        """Return why the AO sample s reports is not one the bridge sent, or ''."""
-        ao, a = s.ao[0], s.applied_answers
-        prev = self._prev[1] if self._prev is not None and \
-            P.seq_diff(s.seq, self._prev[0]) == 1 else None
-        self._prev = (s.seq, ao)
-        if a == P.NO_SEQ:
-            return ''
-        sent = self._sent.get(a)
-        tol = self.TOL_V
-        if sent and any(abs(ao - c) <= tol for c in sent):
-            return ''
-        if sent and s.flags & P.FLAG_SLEW_LIMITED and (prev is None or any(
-                min(prev, c) - tol <= ao <= max(prev, c) + tol for c in sent)):
-            return ''
-        what = ', '.join(f'{c:.6g}' for c in sorted(sent)) + ' V' if sent else 'no command'
-        return (f'AO mismatch: the target applies {ao:.6g} V (AO) for sample {a}, the '
-                f'bridge sent {what}: driving to safe_voltage')
-
-
-def gate_from(values, period_s, gate=None):
-    args = (values['v_min'], values['v_max'], values['slew_limit_v_per_s'],
-            values['safe_voltage'], values['command_timeout_s'], values['estop_min_m'],
-            values['estop_max_m'], values['estop_samples'])
-    if gate is None:
-        return SafetyGate(*args, period_s)
-    gate.configure(*args)
-    return gate
-
-
-def scaling_from(values):
-    return P.Scaling(amp_gain=values['amp_gain'], laser_gain_v_per_m=values['laser_gain_v_per_m'],
-                     laser_offset_v=values['laser_offset_v'],
-                     strain_gauge_gain_v_per_m=values['strain_gauge_gain_v_per_m'],
-                     strain_gauge_offset_v=values['strain_gauge_offset_v'],
-                     monitor_gain=values['monitor_gain'])
-
-
-# --------------------------------------------------------------------------- backends
-
-class UdpLink:
-    """The host end of docs/protocol.md: one connected socket, a receive thread.
-
-    The socket is bound to the address of the interface that routes to the target (never
-    0.0.0.0) and connected to (host, port): the kernel hands it datagrams from the
-    target's address only. protocol.HostEnd seals what goes out and screens what comes
-    in; on_packet sees only packets it accepted.
-    """
-
-    hardware_id = 'udp'
-
-    def __init__(self, host, port, local_port, on_packet, key):
-        try:
-            ip = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)[0][4][0]
-        except (OSError, UnicodeError, ValueError) as e:
-            raise ValueError(f'target_host {host!r} does not resolve to an IPv4 address: '
-                             f'{getattr(e, "strerror", None) or e}') from None
-        self.addr = (ip, port)
-        self.hardware_id = f'udp://{host}:{port}'
-        self.on_packet = on_packet
-        self.end = P.HostEnd(key)
-        self.session = self.end.session
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.local_ip = route_source(ip, port)
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            self.sock.bind((self.local_ip, local_port))
-            self.sock.connect(self.addr)
-        except OSError as e:
-            self.sock.close()
-            raise ValueError(f'cannot open the link to {ip}:{port} from local port '
-                             f'{local_port}: {e.strerror}') from None
-        self.local_port = self.sock.getsockname()[1]
-        self.sock.settimeout(0.05)
-        self._hb_seq = 0
-        self._seq = 0
-        self._last_hb = None        # (state, rate) of the newest heartbeat sent
-        self._send_lock = threading.Lock()
-        self._closed = threading.Event()
-        self.errors = 0
-        self.thread = threading.Thread(target=self._receive, name='bridge_rx', daemon=True)
-
-    @property
-    def counts(self):
-        return self.end.counts
-
-    def start(self):
-        self.thread.start()
-
-    def close(self):
-        self._closed.set()
-        self.thread.join(1.0)
-        self.sock.close()
-
-    def _send(self, pkt):
-        try:
-            self.sock.send(self.end.seal(pkt))
-        except OSError:
-            # No target listening (ICMP refused) or no route: the liveness check reports it.
-            self.errors += 1
-
-    def send_command(self, answers, ao):
-        with self._send_lock:
-            self._seq = (self._seq + 1) & 0xFFFFFFFF
-            self._send(P.Command(seq=self._seq, t_ns=time.monotonic_ns(), answers=answers,
-                                 ao=(ao,)))
-
-    def send_heartbeat(self, state, rate_hz):
-        with self._send_lock:
-            self._last_hb = (state, rate_hz)
-            self._hb_seq = (self._hb_seq + 1) & 0xFFFFFFFF
-            self._send(P.Heartbeat(seq=self._hb_seq, t_ns=time.monotonic_ns(), state=state,
-                                   rate_hz=rate_hz))
-
-    def _receive(self):
-        while not self._closed.is_set():
-            try:
-                data = self.sock.recv(2048)
-            except socket.timeout:
-                continue
-            except OSError:
-                # ICMP port unreachable from a dead target arrives as an error on the
-                # next receive; nothing else to do but go on listening.
-                if self._closed.is_set():
-                    return
-                self.errors += 1
-                time.sleep(0.001)
-                continue
-            rx_ns = time.monotonic_ns()
-            challenge = self.end.challenge
-            pkt = self.end.open(data)
-            if pkt is None:
-                continue
-            if self.end.challenge != challenge and self._last_hb is not None:
-                # A (re)started target's challenge: say again what we want, carrying it,
-                # rather than wait a heartbeat period.
-                self.send_heartbeat(*self._last_hb)
-            self.on_packet(pkt, rx_ns)
-
-
-def route_source(ip, port):
-    """Return the local address the kernel would send to (ip, port) from."""
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        probe.connect((ip, port))       # a route lookup; UDP sends nothing
-        return probe.getsockname()[0]
-    finally:
-        probe.close()
-
-
-def _first_sentence(error):
-    text = ' '.join(str(error).split()) or type(error).__name__
-    return text.split('. ')[0].rstrip('.')
-
-
-class DaqmxLink:
-    """NI-DAQmx on this host: a software-timed loop with the target's semantics.
-
-    Each tick writes the AO command answering the previous sample (or holds the last),
-    reads the AI channels and hands a protocol Sample to the bridge, exactly as a UDP
-    target would. Software timing on a general-purpose OS jitters far more than the
-    cRIO's FPGA loop: use it for bench checks, the UDP target for control.
-    """
-
-    def __init__(self, ao_channel, ai_channels, rate_hz, on_packet, scaling, safe_voltage):
-        try:
-            import nidaqmx
-            from nidaqmx.system import System
-        except ImportError:
-            raise BackendUnavailable('backend nidaqmx needs the nidaqmx Python package, which '
-                                     'is not installed (pip install nidaqmx).') from None
-        try:
-            System.local().driver_version
-        except Exception as e:   # noqa: BLE001 - DaqNotFoundError and kin, any platform
-            raise BackendUnavailable(f'backend nidaqmx cannot reach the NI-DAQmx driver: '
-                                     f'{_first_sentence(e)}.') from None
-        self.hardware_id = f'nidaqmx:{ao_channel},{ai_channels}'
-        self.counts = {}
-        self.nidaqmx = nidaqmx
-        self.on_packet = on_packet
-        self.scaling = scaling
-        self.period_ns = int(round(1e9 / rate_hz))
-        self.rate_hz = rate_hz
-        self.safe_ao = scaling.ao_from_piezo(safe_voltage)
-        r = scaling.module_range_v
-        try:
-            self.ao_task = nidaqmx.Task()
-            self.ao_task.ao_channels.add_ao_voltage_chan(ao_channel, min_val=-r, max_val=r)
-            self.ai_task = nidaqmx.Task()
-            self.ai_task.ai_channels.add_ai_voltage_chan(ai_channels, min_val=-r, max_val=r)
-        except Exception as e:   # noqa: BLE001
-            raise BackendUnavailable(f'backend nidaqmx could not open {ao_channel} / '
-                                     f'{ai_channels}: {_first_sentence(e)}.') from None
-        self.session = 1
-        self.commands = {}
-        self.streaming = False
-        self._start = False
-        self._lock = threading.Lock()
-        self._closed = threading.Event()
-        self.thread = threading.Thread(target=self._loop, name='bridge_daqmx', daemon=True)
-
-    def start(self):
-        self.thread.start()
-
-    def close(self):
-        self._closed.set()
-        self.thread.join(1.0)
-        try:
-            self.ao_task.write(self.safe_ao)
-        finally:
-            self.ao_task.close()
-            self.ai_task.close()
-
-    def send_command(self, answers, ao):
-        with self._lock:
-            self.commands[answers] = (ao, time.monotonic_ns())
-
-    def send_heartbeat(self, state, rate_hz):
-        with self._lock:
-            start = state == P.STATE_RUN and not self.streaming
-            self.streaming = state == P.STATE_RUN
-            if start:
-                self._start = True
-
-    def _loop(self):
-        seq = 0
-        ao = self.safe_ao
-        applied = P.NO_SEQ
-        sent = {}
-        next_t = time.monotonic_ns()
-        while not self._closed.is_set():
-            next_t += self.period_ns
-            delay = next_t - time.monotonic_ns()
-            if delay > 0:
-                time.sleep(delay * 1e-9)
-            now = time.monotonic_ns()
-            flags = 0
-            latency = 0
-            with self._lock:
-                streaming, start = self.streaming, self._start
-                self._start = False
-                cmd = self.commands.pop(seq - 1, None)
-                self.commands = {a: c for a, c in self.commands.items() if a >= seq}
-            if not streaming:
-                ao = self.safe_ao
-            elif start:
-                flags |= P.FLAG_STREAM_START
-            elif cmd is not None:
-                ao, applied = cmd[0], seq - 1
-                latency = cmd[1] - sent.get(seq - 1, cmd[1])
-            else:
-                flags |= P.FLAG_LATE
-            self.ao_task.write(ao)
-            ai = tuple(float(v) for v in self.ai_task.read())
-            if streaming:
-                sent = {seq: now}
-                self.on_packet(P.Sample(seq=seq, t_ns=now, ai=ai, ao=(ao,),
-                                        applied_answers=applied, latency_ns=latency,
-                                        session=self.session, flags=flags), now)
-            seq += 1
-
-
 # --------------------------------------------------------------------------- the node
 
 class HardwareBridge(Node):
@@ -596,7 +137,7 @@ class HardwareBridge(Node):
         self.params = ParameterSet(self, SPECS, self._validate, self._apply)
         # First, before anything is created: a missing or unsafe key file ends the
         # start in one line (exit status 2).
-        self.key = P.load_key(self.params['key_file']) \
+        self.key = load_key(self.params['key_file']) \
             if self.params['backend'] == 'udp' else None
         self.rate = self.params['control_rate_hz']
         self.dt_ns = int(round(1e9 / self.rate))

@@ -57,8 +57,9 @@ def _node_class():
 
     from .common import ParameterSet
     from .plant_simulator import MODEL_SPECS, plant_params_from, _PLANT_FIELDS
-    from ..bridge.protocol import load_key
-    from ..bridge.target import FaultInjection, TargetConfig, TargetEmulator
+    from ..bridge.keys import load_key
+    from ..bridge.target import TargetEmulator
+    from ..bridge.target_config import FaultInjection, TargetConfig
 
     def faults_from(values):
         return FaultInjection(*(values[k] for k in _FAULTS), seed=values['fault_seed'])
