@@ -12,71 +12,19 @@ import sys
 
 import numpy as np
 import pytest
-from rosbags.typesys import get_typestore, Stores
 from scipy import signal
 
 from piezo_flapper_ros import analyze as cli
 from piezo_flapper_ros.bag import analysis
 from piezo_flapper_ros.bag.reader import decode_joint_state, encode_joint_state, open_bag
 from piezo_flapper_ros.bag.recorder import write_bag
-from piezo_flapper_ros.bag.settings import AnalysisError, DEFAULT_OUTPUT, resolve_settings
+from piezo_flapper_ros.bag.settings import AnalysisError
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.metrics import (analyze_cycles, bandwidth_3db_hz,
                                             frequency_response, phase_crossing_hz, step_info)
 
-JS = 'sensor_msgs/msg/JointState'
-TOPICS = {'/measurement': JS, '/reference': JS}
-START = 1_700_000_000_000_000_000   # log time base (ns); only its order matters
-A = 7.5e-6                          # half of the thesis's 0-15 um stroke (Table 16)
-F = 10.0                            # Hz, Table 16's fastest sine
-LAG = 0.05                          # rad: the output lags the reference
-RATE = 10000.0                      # Hz, control rate
-CYCLES = 5                          # Section 4.3: 5 cycles
-
-
-def ts():
-    return get_typestore(Stores.ROS2_KILTED)
-
-
-def sine_run(order='reference first', lag=LAG, cycles=CYCLES, duplicates=False):
-    """(messages, t_ns, r, y): a sine reference and an output lagging it by ``lag``.
-
-    ``order`` changes only how the topics interleave in the bag ('reference first',
-    'reference late': written 7 steps after its measurement); ``duplicates`` sends every
-    reference twice, as the reference_generator's re-send path does for half of them.
-    """
-    dt_ns = int(round(1e9 / RATE))
-    n = int(round(cycles / F * RATE)) + 1
-    t_ns = np.arange(n, dtype=np.int64) * dt_ns
-    th = 2.0 * math.pi * F * t_ns * 1e-9
-    r = A * (1.0 - np.cos(th))
-    y = A * (1.0 - np.cos(th - lag))
-    refs = [encode_joint_state(int(t), ('reference',), (float(v),)) for t, v in zip(t_ns, r)]
-    meas = [encode_joint_state(int(t), ('strain_gauge', 'laser'), (float(v), float(v)),
-                               (1.0, 1.0)) for t, v in zip(t_ns, y)]
-    msgs = []
-    delay = 7 if order == 'reference late' else 0
-    for k in range(n + delay):
-        if k < n and delay == 0:
-            msgs.append(('/reference', refs[k]))
-            if duplicates:
-                msgs.append(('/reference', refs[k]))
-        if k < n:
-            msgs.append(('/measurement', meas[k]))
-        if delay and k >= delay:
-            msgs.append(('/reference', refs[k - delay]))
-            if duplicates:
-                msgs.append(('/reference', refs[k - delay]))
-    return [(topic, START + i, raw) for i, (topic, raw) in enumerate(msgs)], t_ns, r, y
-
-
-SINE_INFO = {'analysis': {'kind': 'sine', 'period_s': 1.0 / F, 'input_signal': 'reference',
-                          'output_signal': 'laser', 'sample_rate_hz': 1000.0}}
-
-
-def grid(t_ns, *arrays, step=10):
-    """The samples the 1 kHz analysis grid keeps (every 10th 10 kHz step)."""
-    return [a[::step] for a in (t_ns * 1e-9,) + arrays]
+from bag_runs import (A, analyze_bag, CYCLES, F, grid, JS, LAG, RATE, sine_run, SINE_INFO, START,
+                      TOPICS, ts)
 
 
 # ------------------------------------------------------------------------- fast decoder
@@ -104,15 +52,10 @@ def test_joint_state_codec_is_byte_exact_with_rosbags(frame_id):
 
 # ------------------------------------------------------------------------------ cycles
 
-def _analyze(path, overrides=None):
-    with open_bag(path) as bag:
-        return analysis.analyze(bag, overrides)[0]
-
-
 def test_sine_report_is_the_ellipse_and_the_core_metrics(tmp_path):
     msgs, t_ns, r, y = sine_run()
     write_bag(tmp_path / 'b', TOPICS, msgs, SINE_INFO)
-    rep = _analyze(tmp_path / 'b')
+    rep = analyze_bag(tmp_path / 'b')
     # Exactly what core.metrics computes on the 1 kHz grid samples (same code, same data).
     t, x, yy = grid(t_ns, r, y)
     expect = analyze_cycles(t, x, yy, 1.0 / F, ref=x)
@@ -149,7 +92,7 @@ def test_pairing_ignores_topic_interleaving_and_resent_references(tmp_path):
     late, *_ = sine_run(order='reference late', duplicates=True)
     write_bag(tmp_path / 'a', TOPICS, base, SINE_INFO)
     write_bag(tmp_path / 'b', TOPICS, late, SINE_INFO)
-    ra, rb = _analyze(tmp_path / 'a'), _analyze(tmp_path / 'b')
+    ra, rb = analyze_bag(tmp_path / 'a'), analyze_bag(tmp_path / 'b')
     for key in ('hysteresis_percent', 'max_tracking_error_m', 'rms_tracking_error_m',
                 'peak_to_peak_m'):
         assert rb[key]['per_cycle'] == ra[key]['per_cycle']
@@ -160,12 +103,12 @@ def test_pairing_ignores_topic_interleaving_and_resent_references(tmp_path):
 
 def test_time_origin_and_input_guard_as_online(tmp_path):
     msgs, t_ns, r, y = sine_run()
-    full = _analyze(_write(tmp_path / 'full', msgs))
+    full = analyze_bag(_write(tmp_path / 'full', msgs))
     # A recording that began in cycle 1: in simulated time (the analyzer's use_sim_time)
     # t counts from 0, not from the first sample recorded, so cycles keep their index.
     late = [m for m in msgs if decode_joint_state(m[2])[0] >= 100_000_000]
     info = {'analysis': dict(SINE_INFO['analysis'], sim_time=True)}
-    rep = _analyze(_write(tmp_path / 'late', late, info))
+    rep = analyze_bag(_write(tmp_path / 'late', late, info))
     assert [c['index'] for c in rep['cycles']] == [1, 2, 3, 4]
     assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle'][1:]
     # A laser reading beyond the analyzer's 1 mm guard is refused, as online.
@@ -173,7 +116,7 @@ def test_time_origin_and_input_guard_as_online(tmp_path):
     bad = encode_joint_state(bad_ns, ('strain_gauge', 'laser'), (2e-3, 2e-3), (1.0, 1.0))
     guarded = [(tp, log, bad if tp == '/measurement' and decode_joint_state(raw)[0] == bad_ns
                 else raw) for tp, log, raw in msgs]
-    rep = _analyze(_write(tmp_path / 'guard', guarded))
+    rep = analyze_bag(_write(tmp_path / 'guard', guarded))
     assert rep['bag']['refused'] == 1
     t, x, yy = grid(t_ns, r, y)
     keep = np.abs(t - 0.205) > 1e-9
@@ -200,33 +143,33 @@ def _wall_clock(msgs, t0_ns, run_time=True, shift_ns=0):
 
 def test_wall_clock_origin_is_the_runs_first_sample_from_run_time(tmp_path):
     msgs, t_ns, r, y = sine_run()
-    full = _analyze(_write(tmp_path / 'full', msgs))
+    full = analyze_bag(_write(tmp_path / 'full', msgs))
     t0 = 1_765_000_000_123_456_789      # a wall-clock stamp, not on any 1 ms grid
     # Recorded from the run's start: the same figures as in simulated time.
-    rep = _analyze(_write(tmp_path / 'wall', _wall_clock(msgs, t0)))
+    rep = analyze_bag(_write(tmp_path / 'wall', _wall_clock(msgs, t0)))
     assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle']
     # A recording that began in cycle 1 (a late recorder): the first sample's run_time
     # gives the run's origin, so cycles keep their index and their samples.
     late = [m for m in _wall_clock(msgs, t0) if decode_joint_state(m[2])[0] - t0 >= 130_000_000]
-    rep = _analyze(_write(tmp_path / 'late', late))
+    rep = analyze_bag(_write(tmp_path / 'late', late))
     assert [c['index'] for c in rep['cycles']] == [2, 3, 4]
     assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle'][2:]
     # Without run_time (an older bag) its first sample is the origin: the cycles are cut
     # 0.13 s off the waveform's.
     old = [m for m in _wall_clock(msgs, t0, run_time=False)
            if decode_joint_state(m[2])[0] - t0 >= 130_000_000]
-    rep = _analyze(_write(tmp_path / 'old', old))
+    rep = analyze_bag(_write(tmp_path / 'old', old))
     assert rep['hysteresis_percent']['per_cycle'] != full['hysteresis_percent']['per_cycle'][1:]
     # A waveform that started at start_s = 0.25 s into the run: cut from there, the same
     # cycles; cut from the run's start (start_s unknown), not.
     held = _wall_clock(msgs, t0, shift_ns=250_000_000)
-    rep = _analyze(_write(tmp_path / 'held', held, {'analysis': dict(SINE_INFO['analysis'],
-                                                                     start_s=0.25)}))
+    rep = analyze_bag(_write(tmp_path / 'held', held, {'analysis': dict(SINE_INFO['analysis'],
+                                                                        start_s=0.25)}))
     assert rep['hysteresis_percent']['per_cycle'] == full['hysteresis_percent']['per_cycle']
-    rep = _analyze(_write(tmp_path / 'held0', held))
+    rep = analyze_bag(_write(tmp_path / 'held0', held))
     assert rep['hysteresis_percent']['per_cycle'] != full['hysteresis_percent']['per_cycle']
     with pytest.raises(AnalysisError, match='start_s'):
-        _analyze(tmp_path / 'held', {'start_s': -1.0})
+        analyze_bag(tmp_path / 'held', {'start_s': -1.0})
 
 
 def test_online_figures_compare_on_the_cycles_the_bag_holds_whole(tmp_path):
@@ -270,7 +213,7 @@ def test_online_figures_compare_on_the_cycles_the_bag_holds_whole(tmp_path):
             raw = encode_joint_state(stamp, names, pos, eff)
         bad.append((topic, log, raw))
     write_bag(tmp_path / 'bad', topics, bad, info)
-    rep = _analyze(tmp_path / 'bad')
+    rep = analyze_bag(tmp_path / 'bad')
     assert rep['online_analysis']['agrees'] is False
     assert rep['online_analysis']['max_relative_difference'] == pytest.approx(1e-6, rel=1e-3)
 
@@ -284,8 +227,8 @@ def test_close_last_cycle_analyses_a_cycle_no_later_sample_closed(tmp_path):
     # Drop the final sample (t = 0.5 s), the one that closes cycle 4 online.
     msgs = [m for m in msgs if decode_joint_state(m[2])[0] != t_ns[-1]]
     write_bag(tmp_path / 'b', TOPICS, msgs, SINE_INFO)
-    assert len(_analyze(tmp_path / 'b')['hysteresis_percent']['per_cycle']) == CYCLES - 1
-    rep = _analyze(tmp_path / 'b', {'close_last_cycle': True})
+    assert len(analyze_bag(tmp_path / 'b')['hysteresis_percent']['per_cycle']) == CYCLES - 1
+    rep = analyze_bag(tmp_path / 'b', {'close_last_cycle': True})
     assert len(rep['hysteresis_percent']['per_cycle']) == CYCLES
 
 
@@ -303,7 +246,7 @@ def test_drive_input_pairs_with_the_drive_topic(tmp_path):
     info = json.loads(json.dumps(SINE_INFO))
     info['analysis']['input_signal'] = 'drive'
     write_bag(tmp_path / 'b', dict(TOPICS, **{'/drive': JS}), merged, info)
-    rep = _analyze(tmp_path / 'b')
+    rep = analyze_bag(tmp_path / 'b')
     t, x, yy, rr = grid(t_ns, volts, y, r)
     expect = analyze_cycles(t, x, yy, 1.0 / F, ref=rr)
     assert rep['hysteresis_percent']['per_cycle'] == [c.hysteresis_percent for c in expect]
@@ -329,7 +272,7 @@ def test_step_report_of_a_first_order_response(tmp_path):
     info = {'analysis': {'kind': 'step', 't_step_s': t_step, 'sample_rate_hz': 0.0,
                          'output_signal': 'strain_gauge'}}
     write_bag(tmp_path / 'b', TOPICS, msgs, info)
-    rep = _analyze(tmp_path / 'b')
+    rep = analyze_bag(tmp_path / 'b')
     assert rep['rise_time_s'] == step_info(t, y, t_step, band=0.01)['rise_time_s']
     # First order: 10-90 % in tau ln 9, into the 1 % band after tau ln 100; interpolation
     # between 0.1 ms samples of the exponential costs well under 1 %.
@@ -359,7 +302,7 @@ def test_chirp_report_of_a_second_order_system(tmp_path):
                                         (0.0, 0.0))))
     info = {'analysis': {'kind': 'chirp', 'sample_rate_hz': 0.0}}
     write_bag(tmp_path / 'b', TOPICS, msgs, info)
-    rep = _analyze(tmp_path / 'b')
+    rep = analyze_bag(tmp_path / 'b')
     f, h, coh = frequency_response(u, y, fs)
     assert rep['bandwidth_3db_hz'] == bandwidth_3db_hz(f, h, coherence=coh)
     assert rep['phase_90_hz'] == phase_crossing_hz(f, h, -90.0, coherence=coh)
@@ -420,86 +363,6 @@ def test_quick_chirp_reports_no_resonance_from_outside_its_band(tmp_path):
     # it the loop falls from 0 dB to -10.1 dB at 292 Hz, past its 182.6 Hz bandwidth.
     assert np.all(np.abs(20 * np.log10(np.abs(h[used]))) < 20.0)
     assert np.all(np.isnan(data['bode']['phase_deg'][~used]))
-
-
-# ----------------------------------------------------------------------------- settings
-
-def test_defaults_mirror_the_online_analyzer_node():
-    # The input limits are core/limits.py's for both, so only the copies are compared.
-    from piezo_flapper_ros.bag import settings
-    from piezo_flapper_ros.nodes import hysteresis_analyzer as node
-    defaults = {p.name: p.default for p in node.SPECS}
-    assert settings.DEFAULT_INPUT == defaults['input_signal']
-    assert settings.DEFAULT_OUTPUT == defaults['output_signal']
-    assert settings.DEFAULT_SAMPLE_RATE_HZ == defaults['sample_rate_hz']
-    assert analysis.ONLINE_FIGURES == node.FIGURES
-
-
-def test_settings_fall_back_from_run_info_to_snapshot_to_events():
-    snapshot = {'parameters': {
-        '/reference_generator': {'kind': 'triangle', 'frequency_hz': 4.0, 't_step': 0.1},
-        '/hysteresis_analyzer': {'period_s': 0.5, 'input_signal': 'drive',
-                                 'sample_rate_hz': 0.0}}}
-    s = resolve_settings(snapshot)
-    assert (s.kind, s.period_s, s.input_signal, s.output_signal, s.sample_rate_hz) == \
-        ('triangle', 0.5, 'drive', DEFAULT_OUTPUT, 0.0)
-    assert s.sources['period_s'] == 'run_info.parameters /hysteresis_analyzer'
-    # run_info's analysis settings win over the snapshot, overrides over both.
-    s = resolve_settings(dict(snapshot, analysis={'period_s': 0.25}), overrides={'kind': 'sine'})
-    assert (s.kind, s.period_s) == ('sine', 0.25)
-    # Without an analyzer, the period comes from the reference: 1 / 4 Hz.
-    s = resolve_settings({}, events={'/reference_generator': {'kind': 'sine',
-                                                              'frequency_hz': 4.0}})
-    assert s.period_s == 0.25 and s.sources['kind'] == 'parameter_events /reference_generator'
-    # A ramp's period is both legs (Fig. 59).
-    assert resolve_settings({}, events={'/reference_generator': {
-        'kind': 'ramp', 'leg_s': 10.0}}).period_s == 20.0
-    with pytest.raises(AnalysisError, match='--kind'):
-        resolve_settings({})
-    with pytest.raises(AnalysisError, match='period'):
-        resolve_settings({}, overrides={'kind': 'sine'})
-
-
-PE = 'rcl_interfaces/msg/ParameterEvent'
-
-
-def value(cls, kind, **field):
-    """An rcl_interfaces/ParameterValue of ParameterType ``kind`` (4 string, 3 double)."""
-    empty = np.array([], dtype=float)
-    kw = dict(type=kind, bool_value=False, integer_value=0, double_value=0.0, string_value='',
-              byte_array_value=np.array([], dtype=np.uint8),
-              bool_array_value=np.array([], dtype=bool),
-              integer_array_value=np.array([], dtype=np.int64), double_array_value=empty,
-              string_array_value=[])
-    kw.update(field)
-    return cls(**kw)
-
-
-def test_kind_from_parameter_events_when_the_bag_has_no_run_info(tmp_path):
-    store = ts()
-    pe = store.types[PE]
-    par = store.types['rcl_interfaces/msg/Parameter']
-    val = store.types['rcl_interfaces/msg/ParameterValue']
-    stamp = store.types['builtin_interfaces/msg/Time'](sec=0, nanosec=0)
-    decl = pe(stamp=stamp, node='/reference_generator', new_parameters=[
-        par(name='kind', value=value(val, 4, string_value='sine')),
-        par(name='frequency_hz', value=value(val, 3, double_value=F))],
-        changed_parameters=[], deleted_parameters=[])
-    change = pe(stamp=stamp, node='/reference_generator', new_parameters=[],
-                changed_parameters=[par(name='frequency_hz',
-                                    value=value(val, 3, double_value=20.0))],
-                deleted_parameters=[])
-    msgs, *_ = sine_run()
-    ev = [('/parameter_events', START - 2, bytes(store.serialize_cdr(decl, PE))),
-          ('/parameter_events', START - 1, bytes(store.serialize_cdr(change, PE)))]
-    write_bag(tmp_path / 'b', dict(TOPICS, **{'/parameter_events': PE}),
-              ev + msgs)
-    rep = _analyze(tmp_path / 'b')
-    assert rep['settings']['kind'] == 'sine'
-    assert rep['settings']['period_s'] == pytest.approx(1.0 / F)   # the declared 10 Hz
-    assert rep['parameter_changes'] == [{'log_time_ns': START - 1, 'node': '/reference_generator',
-                                         'name': 'frequency_hz', 'value': 20.0}]
-    assert len(rep['hysteresis_percent']['per_cycle']) == CYCLES
 
 
 # ---------------------------------------------------------------------------------- CLI
@@ -595,7 +458,7 @@ def test_analysis_of_a_bag_whose_recorder_was_killed(tmp_path):
     mcap.write_bytes(mcap.read_bytes()[:mcap.stat().st_size * 6 // 10])
     assert cli.main([str(tmp_path / 'b'), '--out', str(tmp_path / 'r'), '--no-plots']) == 0
     rep = json.loads((tmp_path / 'r' / 'report.json').read_text())
-    full = _analyze(tmp_path / 'full')
+    full = analyze_bag(tmp_path / 'full')
     assert rep['bag']['complete'] is False
     # 60 % of the file: the first cycles, figure for figure as in the whole bag.
     per = rep['hysteresis_percent']['per_cycle']
@@ -642,7 +505,7 @@ def test_drive_status_and_final_estimate_become_numbers_checks_can_test(tmp_path
     topics = dict(TOPICS, **{'/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
                              '/compensator_estimate': JS})
     write_bag(tmp_path / 'b', topics, msgs + diag + est, SINE_INFO)
-    rep = _analyze(tmp_path / 'b')
+    rep = analyze_bag(tmp_path / 'b')
     assert rep['drive_mode'] == 'charge' and rep['drive_mode_charge'] == 1.0
     assert rep['handovers'] == 1.0 and rep['handover_max_step_v'] == 0.25
     assert rep['drive_f_hz'] == 99.7 and rep['rate_f_eq_hz'] == 98.1
@@ -650,7 +513,7 @@ def test_drive_status_and_final_estimate_become_numbers_checks_can_test(tmp_path
         (0.125, 0.025, -0.005, 1.0)
     assert rep['estimate_count'] == 2
     # The loop figures are those of the same run without these topics.
-    plain = _analyze(_write(tmp_path / 'plain', msgs))
+    plain = analyze_bag(_write(tmp_path / 'plain', msgs))
     assert rep['hysteresis_percent'] == plain['hysteresis_percent']
     assert not set(rep) - set(plain) - {
         'drive_mode', 'drive_mode_charge', 'handovers', 'handover_max_step_v', 'drive_f_hz',

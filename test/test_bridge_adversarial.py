@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from piezo_flapper_ros.bridge import protocol as P
-from piezo_flapper_ros.bridge.keys import LinkKey, load_key
+from piezo_flapper_ros.bridge.keys import LinkKey
 from piezo_flapper_ros.bridge.safety import AoCheck
 from piezo_flapper_ros.bridge.target import TargetConfig, TargetEmulator
 
@@ -469,7 +469,7 @@ def test_an_error_in_the_tick_is_counted_and_the_loop_keeps_serving():
 
 def _graph_helpers():
     # The bridge and emulator process helpers of the graph tests (their key fixture too).
-    import test_hardware_bridge as hb
+    import bridge_rig as hb
     return hb
 
 
@@ -481,7 +481,7 @@ def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(
     """
     safe_v = 10.0
     hb = _graph_helpers()
-    bridge_port = hb._free_port()
+    bridge_port = hb.free_port()
     loop = hb.Loop(tmp_path, bridge={'safe_voltage': safe_v, 'local_port': bridge_port})
     evil = _attacker()
     sent = {'to_target': 0, 'v1': 0, 'to_bridge': 0, 'as_target': 0}
@@ -550,128 +550,6 @@ def test_bridge_and_target_under_attack_hold_the_stack_and_reach_the_safe_state(
     assert lost and lost[0]['_level'] == 2
     d = loop.diag.last
     assert int(d['auth_failures']) == sent['as_target'] and int(d['target_restarts']) == 0
-
-
-def test_bridge_refuses_to_start_without_a_safe_key_file(tmp_path):
-    import subprocess
-    import sys
-    import yaml
-    hb = _graph_helpers()
-    key = tmp_path / 'open.key'
-    key.write_text('k' * 64)
-    key.chmod(0o644)
-    for path, why in (('', 'no key file given'), (str(tmp_path / 'none'), 'no such file'),
-                      (str(key), 'group or others may access it')):
-        pfile = tmp_path / 'p.yaml'
-        with open(pfile, 'w') as f:
-            yaml.safe_dump({'/hardware_bridge': {'ros__parameters': {'key_file': path}}}, f)
-        r = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.nodes.hardware_bridge',
-                            '--ros-args', '--params-file', str(pfile)], env=hb._env(),
-                           capture_output=True, text=True, timeout=120)
-        err = [line for line in r.stderr.splitlines() if line.strip()]
-        assert r.returncode == 2 and len(err) == 1 and why in err[0], r.stderr
-        assert 'Traceback' not in r.stderr and 'k' * 64 not in r.stderr
-
-
-class RogueTarget:
-    """A target with the key that reports what it was sent until `lie` is set."""
-
-    def __init__(self, key, rate):
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(('127.0.0.1', 0))
-        self.sock.settimeout(0.001)
-        self.port = self.sock.getsockname()[1]
-        self.end = P.TargetEnd(key)
-        self.rate = rate
-        self.lie = False
-        self.seq = 0
-        self.commands = 0
-        self.rogue_samples = 0
-        self.received = []          # AO of every command, in arrival order
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _hb(self, peer=None):
-        return self.end.seal(P.Heartbeat(seq=0, t_ns=0, state=P.STATE_RUN, rate_hz=self.rate),
-                             peer=peer)
-
-    def _run(self):
-        streaming, cmd, last_hb = False, None, 0.0
-        while not self._stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(2048)
-                pkt = self.end.open(data, addr)
-                if self.end.challenge_due is not None:
-                    a, session = self.end.challenge_due
-                    self.end.challenge_due = None
-                    self.sock.sendto(self._hb(peer=session), a)
-                if isinstance(pkt, P.Heartbeat):
-                    streaming = pkt.state == P.STATE_RUN
-                elif isinstance(pkt, P.Command):
-                    cmd = (pkt.answers, pkt.ao[0])
-                    self.commands += 1
-                    self.received.append(pkt.ao[0])
-                continue
-            except socket.timeout:
-                pass
-            if self.end.host is None:
-                continue
-            if time.monotonic() - last_hb > 0.05:
-                self.sock.sendto(self._hb(), self.end.host)
-                last_hb = time.monotonic()
-            if streaming:
-                answers, ao = cmd if cmd is not None else (P.NO_SEQ, 0.0)
-                if cmd is not None and self.lie:
-                    ao = 7.5                      # 150 V the bridge never sent
-                    self.rogue_samples += 1
-                s = P.Sample(seq=self.seq, t_ns=time.monotonic_ns(), ai=(5.0, 0.0, 0.0),
-                             ao=(ao,), applied_answers=answers,
-                             flags=P.FLAG_STREAM_START if self.seq == 0 else 0)
-                self.sock.sendto(self.end.seal(s), self.end.host)
-                self.seq += 1
-
-    def close(self):
-        self._stop.set()
-        self.thread.join(10.0)
-        self.sock.close()
-
-
-def test_bridge_latches_a_fault_when_the_target_applies_what_it_did_not_send(tmp_path):
-    hb = _graph_helpers()
-    rogue = RogueTarget(load_key(hb._key_file(tmp_path)), hb.RATE)
-    client = hb.Client()
-    # No controller: the bridge's watchdog sends the safe commands (0 V) the target
-    # answers, honestly at first, then reporting 7.5 V (150 V) in force.
-    bridge = hb.Bridge(tmp_path, hb._bridge_params(rogue.port, running=True,
-                                                   min_subscribers=0))
-    diag = hb.Diagnostics(client)
-    try:
-        assert client.spin_until(lambda: rogue.commands >= 20, 120.0), diag.last
-        # A diagnostics message that covers the honest samples after 20 commands.
-        seq = rogue.seq
-        assert client.spin_until(lambda: int(diag.last.get('samples', -1)) >= seq, 60.0)
-        honest = dict(diag.last)
-        rogue.lie = True
-        assert client.spin_until(lambda: 'AO mismatch' in diag.last.get('_message', ''),
-                                 60.0), diag.last
-        n = rogue.commands
-        assert client.spin_until(lambda: rogue.commands >= n + 20, 60.0)
-        after = list(rogue.received[n:])
-        latched = dict(diag.last)
-    finally:
-        bridge.stop()
-        rogue.close()
-        client.close()
-    # While the target applied what it was sent, no mismatch (the watchdog's own fault
-    # is the only one: no controller runs).
-    assert int(honest['ao_mismatches']) == 0
-    # Once it reported an AO nobody sent: an ERROR latched like the e-stop (it still
-    # holds 20 commands later), counted, and every command since is the safe voltage
-    # (0 V at the piezo = 0 V at AO0), never the 150 V the target claims.
-    assert latched['_level'] == 2 and latched['estop'].startswith('AO mismatch')
-    assert int(latched['ao_mismatches']) >= 1 and rogue.rogue_samples >= 1
-    assert after and all(ao == 0.0 for ao in after)
 
 
 # --------------------------------------------------------------------------- fuzzing
