@@ -262,3 +262,29 @@ def test_stamp_buffer_drops_its_oldest_and_keeps_order():
     b.drop_through(5)
     assert b.keys == [7, 9] and b.get(9) == 90 and len(b) == 2
     assert not math.isnan(b.get(7))
+
+
+def test_realtime_backlog_of_references_and_feedforwards_is_skipped_not_held(ctx):
+    # A controller restarted into a running real-time graph is handed what queued while it
+    # started. Measurements older than max_sample_age_s were already skipped; their
+    # references and feedforwards were held and overfilled the pairing buffer (1024)
+    # behind the fresh samples. Now each is skipped past max_sample_age_s +
+    # max_stamp_lead_s (0.05 + 0.01 s), the fresh steps complete, the buffers stay empty.
+    node = controller(ctx, False, mode='pi_feedforward')
+    try:
+        now = node.get_clock().now().nanoseconds
+        for k in range(2000):                        # 2 s of backlog at 1 kHz
+            src = now - 2_000_000_000 + k * 1_000_000
+            step(node, src, src)
+        fresh = node.get_clock().now().nanoseconds
+        step(node, fresh, fresh)                     # a fresh step completes at once
+        counts = node.guard.counts
+        # 1.94 s of the backlog is older than 0.06 s (refs, ffs) or 0.05 s (samples).
+        assert counts['stale_reference_skipped'] >= 1900, counts
+        assert counts['stale_feedforward_skipped'] >= 1900, counts
+        assert counts['stale_sample_skipped'] >= 1900, counts
+        assert counts.get('pending_dropped', 0) == 0, counts
+        assert node.stepper.last_ns == fresh
+        assert len(node.refs) == len(node.ffs) == len(node.meas) == 0
+    finally:
+        node.destroy_node()

@@ -186,6 +186,19 @@ class PIControllerNode(Node):
                                 else math.nan)
             self._try_step(t_ns)
 
+    def _queued_too_long(self, published_ns, kind):
+        # Real time: the references and feedforwards queued while a restarted controller
+        # started would overfill the pairing buffer behind the fresh measurements
+        # (docs/faults.md). They lead their measurement by at most max_stamp_lead_s.
+        max_age = self.params['max_sample_age_s']
+        if self.sim_time or max_age <= 0.0 or published_ns is None:
+            return False
+        age = self.get_clock().now().nanoseconds - published_ns
+        if age <= (max_age + self.params['max_stamp_lead_s']) * 1e9:
+            return False
+        self.guard.reject(kind, lambda: f'{age * 1e-6:.1f} ms old')
+        return True
+
     def _stamp_ok(self, t_ns, published_ns):
         return self.guard.stamp(t_ns, self.stepper.last_ns, self.bound, published_ns)
 
@@ -218,6 +231,8 @@ class PIControllerNode(Node):
             ok = math.isfinite(self.guard.value(volt, MAX_VOLTAGE_V, 'reference'))
         # Also beyond what the stack can do, whoever published it: a fault on diagnostics.
         ok = self._reference_reach(disp, volt) and ok
+        if self._queued_too_long(published_ns, 'stale_reference_skipped'):
+            return
         if ok and self._stamp_ok(t_ns, published_ns):
             self._hold(self.refs, t_ns, (disp, volt))
             self._try_step(t_ns)
@@ -229,6 +244,8 @@ class PIControllerNode(Node):
             # pi / open_loop step without it, so the compensator's answer often comes
             # after its step: expected, counted, not warned about (issue 21).
             self.guard.count('feedforward_unused')
+            return
+        if self._queued_too_long(published_ns, 'stale_feedforward_skipped'):
             return
         v = self.guard.value(entry(msg, 'feedforward', 'effort'), MAX_VOLTAGE_V, 'feedforward')
         if math.isfinite(v) and self._stamp_ok(t_ns, published_ns):
