@@ -349,7 +349,8 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
     # settle. In cycle 1 the analyzer is SIGKILLed and started again; in cycle 3 the
     # controller. The plant's command watchdog drives the stack to safe_voltage, the
     # restarted controller joins from the voltage the stack holds, and the loop goes on.
-    cycles = 9
+    # 12: the run goes on 5 s past the restarted controller's first refusal (below).
+    cycles = 12
     seconds = START_S + cycles / F
     period_ns = int(round(1e9 / F))
     dt_ns = int(round(1e9 / RATE))
@@ -460,14 +461,17 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
             pytest.skip(f'the restarted controller was in the graph {started} its start, '
                         f'{(run_end - restarted_at["pi_controller"]) * 1e-9:.1f} s before '
                         'the end of the run: too late to drive the plant')
+        # The controller logs (and puts on diagnostics) each kind of refusal at most every
+        # 5 s: a second stale_sample_skipped line means it still got only stale samples
+        # 5 s after its first, the backlog it starts with having long been skipped.
         stale = [m for t, m in diag.others.get('/pi_controller', ())
                  if t > restarted_at['pi_controller'] and 'stale_sample_skipped' in m]
-        if not cleared and stale:
+        if not cleared and len(stale) >= 2:
             # Measured under load: the middleware handed the restarted controller the
             # plant's samples seconds late, for seconds on end (SHM and UDP alike), so it
             # skipped them as stale, as it must (docs/faults.md).
-            pytest.skip('the plant\'s samples reached the restarted controller late and it '
-                        f'skipped them as stale until the end of the run: {stale[0]}')
+            pytest.skip('the plant\'s samples reached the restarted controller late for '
+                        f'5 s and more: {stale[0]}; {stale[-1]}')
         if not cleared and late_share >= 0.1:
             # A starved host may keep the restarted controller from the loop for the rest
             # of the run (a fresh-clone run, the other real-time tests 15-22 % late).
