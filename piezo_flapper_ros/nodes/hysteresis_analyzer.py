@@ -5,6 +5,10 @@ Pairs `measurement`, `reference` and `drive` by stamp and feeds the core's Cycle
 publishes `analysis` (JointState, one named entry per figure, value in `position`:
 percent for *_percent, metres for the rest) and `diagnostics` (WARN when a limit is
 exceeded, with a logged warning).
+
+Its subscriptions are raw: each message is read from its CDR by ros/joint_state.py, for
+the stamp and the entries the analysis needs, without building a JointState (the values
+are the same doubles; docs/performance.md).
 """
 
 import math
@@ -19,6 +23,7 @@ from .common import (entry, InputGuard, joint_state, lockstep_subscription, MAX_
                      stamp_to_ns)
 from ..core import thesis
 from ..core.metrics import CycleAnalyzer
+from ..ros.joint_state import decoding
 
 FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
            'max_tracking_error', 'rms_tracking_error', 'peak_to_peak',
@@ -73,10 +78,12 @@ class HysteresisAnalyzer(Node):
         self.guard = InputGuard(self)
         self.pub = self.create_publisher(JointState, 'analysis', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement)
-        lockstep_subscription(self, JointState, 'reference', self._on_reference)
-        if self.params['input_signal'] == 'drive':
-            lockstep_subscription(self, JointState, 'drive', self._on_drive)
+        for topic, on in (('measurement', self._on_measurement),
+                          ('reference', self._on_reference),
+                          ('drive', self._on_drive)):
+            if topic != 'drive' or self.params['input_signal'] == 'drive':
+                lockstep_subscription(self, JointState, topic,
+                                      decoding(on, self.guard.reject), raw=True)
 
     def _on_measurement(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)

@@ -1,0 +1,221 @@
+"""JointState on the loop's topics as CDR bytes, built without rclpy's message classes.
+
+rclpy's Publisher.publish takes a serialised message (bytes) as well as a message
+object. Building a JointState (its Header and Time, each field through a checking
+setter) and converting it to C cost a loop publisher ~20 us of the ~30 us of a publish;
+the bytes of a JointState whose names and array lengths do not change are one
+struct.pack (docs/performance.md). `build` returns a Sample: the fields the nodes and
+tests read (header.stamp, name, position, effort) and the CDR (`cdr`) to publish.
+
+The CDR is what bag.reader.encode_joint_state writes (little-endian XCDR1, padding
+zeroed): every subscriber, and the bag, reads the same values as from a message object.
+This module imports neither rosbags nor the bag code: the nodes start without them.
+"""
+
+import struct
+
+_ENCAPSULATION = b'\x00\x01\x00\x00'    # CDR, little-endian (what every rmw here writes)
+_U32 = struct.Struct('<I')
+_LAYOUTS = {}
+
+
+class _Stamp:
+    __slots__ = ('sec', 'nanosec')
+
+    def __init__(self, sec, nanosec):
+        self.sec, self.nanosec = sec, nanosec
+
+
+class _Header:
+    __slots__ = ('stamp', 'frame_id')
+
+    def __init__(self, stamp):
+        self.stamp, self.frame_id = stamp, ''
+
+
+class Sample:
+    """A JointState as sent or received: its fields (read like a message's) and its CDR."""
+
+    __slots__ = ('stamp_ns', 'name', 'position', 'effort', 'cdr')
+    velocity = ()
+
+    @property
+    def header(self):
+        sec, nanosec = divmod(self.stamp_ns, 1_000_000_000)
+        return _Header(_Stamp(sec, nanosec))
+
+
+def _layout(names, n_position, n_effort):
+    # XCDR1: each primitive aligned to its size from the payload's start (after the
+    # encapsulation header). Everything between the stamp and the arrays is the same
+    # in every message of these names and lengths: packed once, as bytes.
+    key = (names, n_position, n_effort)
+    packer = _LAYOUTS.get(key)
+    if packer is not None:
+        return packer
+    out = bytearray()
+
+    def pad(n):
+        out.extend(b'\x00' * (-len(out) % n))
+
+    def u32(v):
+        pad(4)
+        out.extend(_U32.pack(v))
+
+    out.extend(b'\x00' * 8)                # stamp: packed per message
+    u32(1)                                  # frame_id '': length with its NUL
+    out.extend(b'\x00')
+    u32(len(names))
+    for name in names:
+        data = name.encode() + b'\x00'
+        u32(len(data))
+        out.extend(data)
+    chunks, start = [], 8
+
+    def array(n):
+        nonlocal start
+        u32(n)
+        if n:
+            pad(8)
+            chunks.append(bytes(out[start:]))
+            out.extend(b'\x00' * 8 * n)
+            start = len(out)
+
+    array(n_position)
+    u32(0)                                  # velocity: none
+    array(n_effort)
+    chunks.append(bytes(out[start:]))
+    arrays = [n for n in (n_position, n_effort) if n]
+    fmt = '<4siI' + ''.join(f'{len(c)}s{n}d' for c, n in zip(chunks, arrays)) \
+        + f'{len(chunks[-1])}s'
+    pack = struct.Struct(fmt).pack
+    if len(arrays) == 2:
+        def packer(sec, nanosec, position, effort):
+            return pack(_ENCAPSULATION, sec, nanosec, chunks[0], *position, chunks[1],
+                        *effort, chunks[2])
+    elif arrays:
+        def packer(sec, nanosec, position, effort):
+            return pack(_ENCAPSULATION, sec, nanosec, chunks[0], *(position or effort),
+                        chunks[1])
+    else:
+        def packer(sec, nanosec, position, effort):
+            return pack(_ENCAPSULATION, sec, nanosec, chunks[0])
+    _LAYOUTS[key] = packer
+    return packer
+
+
+def build(ns, names, position=(), effort=()):
+    """Return the Sample of a stamped JointState (as nodes.common.joint_state builds one)."""
+    names = tuple(names)
+    position = tuple(float(x) for x in position)
+    effort = tuple(float(x) for x in effort)
+    s = Sample()
+    s.stamp_ns = ns = int(ns)
+    s.name = names
+    s.position = position
+    s.effort = effort
+    sec, nanosec = divmod(ns, 1_000_000_000)
+    s.cdr = _layout(names, len(position), len(effort))(sec, nanosec, position, effort)
+    return s
+
+
+_STAMP = struct.Struct('<iI').unpack_from
+_DOUBLES = {}
+
+
+def decode(raw):
+    """Return the Sample of a JointState's CDR (`raw`, as a raw subscription hands it).
+
+    None for big-endian CDR (the caller deserialises it with rclpy). Raises ValueError
+    when the bytes are not a JointState: a hostile or broken publisher is refused like
+    any malformed input, and never ends the node.
+    """
+    if raw[1] != 1:
+        return None
+    try:
+        sec, nanosec = _STAMP(raw, 4)
+        u32 = _U32.unpack_from
+        # p: offset in the payload (after the 4-byte header), which alignment counts from.
+        (n,) = u32(raw, 12)
+        p = 12 + n                          # past frame_id
+        p = (p + 3) & ~3
+        (count,) = u32(raw, 4 + p)
+        p += 4
+        names = []
+        for _ in range(count):
+            p = (p + 3) & ~3
+            (n,) = u32(raw, 4 + p)
+            p += 4
+            if 4 + p + n > len(raw):
+                raise struct.error('a name runs past the end')
+            names.append(bytes(raw[4 + p:4 + p + n - 1]).decode())
+            p += n
+        arrays = []
+        for _ in range(3):                  # position, velocity, effort
+            p = (p + 3) & ~3
+            (n,) = u32(raw, 4 + p)
+            p += 4
+            if n:
+                p = (p + 7) & ~7
+                if 4 + p + 8 * n > len(raw):
+                    raise struct.error('an array runs past the end')
+                fmt = _DOUBLES.get(n)
+                if fmt is None:
+                    fmt = _DOUBLES[n] = struct.Struct(f'<{n}d').unpack_from
+                arrays.append(fmt(raw, 4 + p))
+                p += 8 * n
+            else:
+                arrays.append(())
+    except (struct.error, UnicodeDecodeError) as e:
+        raise ValueError(f'not a JointState: {e}') from None
+    s = Sample()
+    s.stamp_ns = sec * 1_000_000_000 + nanosec
+    s.name = names
+    s.position = arrays[0]
+    s.effort = arrays[2]
+    s.cdr = raw
+    return s
+
+
+def decoding(on_message, reject, with_info=False):
+    """Return a raw subscription's callback handing `on_message` a decoded Sample.
+
+    The handlers read header.stamp, name, position and effort, which a Sample has.
+    Big-endian CDR (no rmw here writes it) goes through rclpy's deserialisation; bytes
+    that are no JointState are refused through `reject('malformed_message')`, as any
+    malformed input is. with_info: the callback takes (message, MessageInfo), as
+    rclpy's does.
+    """
+    def sample(data):
+        try:
+            msg = decode(data)
+        except ValueError:
+            reject('malformed_message')
+            return None
+        if msg is None:
+            from rclpy.serialization import deserialize_message
+            from sensor_msgs.msg import JointState
+            msg = deserialize_message(data, JointState)
+        return msg
+
+    if with_info:
+        def on_raw_info(data, info):
+            msg = sample(data)
+            if msg is not None:
+                on_message(msg, info)
+        return on_raw_info
+
+    def on_raw(data):
+        msg = sample(data)
+        if msg is not None:
+            on_message(msg)
+    return on_raw
+
+
+_CLOCK = struct.Struct('<4siI').pack
+
+
+def clock_cdr(ns):
+    """CDR of a rosgraph_msgs/Clock at ns (a Time: int32 sec, uint32 nanosec)."""
+    sec, nanosec = divmod(int(ns), 1_000_000_000)
+    return _CLOCK(b'\x00\x01\x00\x00', sec, nanosec)
