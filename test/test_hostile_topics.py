@@ -17,6 +17,7 @@ from rclpy.parameter import Parameter
 
 from piezo_flapper_ros.nodes.common import (MAX_FUTURE_NS, joint_state, STAMP_DRIFT,
                                             STAMP_HORIZON_S, STAMP_LEAD_S, StampBuffer)
+from piezo_flapper_ros.ros.joint_state import decode
 
 DT_NS = 100_000             # 10 kHz lockstep step
 LEAD_NS = int(STAMP_LEAD_S * 1e9)
@@ -233,7 +234,8 @@ def test_forged_measurement_ahead_does_not_stop_the_reference_generator(ctx):
         node._on_measurement(meas(near))
         sent.clear()
         node._on_measurement(meas(2 * DT_NS))
-        stamps = {m.header.stamp.nanosec for m in sent}
+        # Published as CDR bytes (ros/joint_state.py): read back with its decoder.
+        stamps = {decode(m).stamp_ns for m in sent}
         assert {2 * DT_NS, 3 * DT_NS, 4 * DT_NS} <= stamps, sorted(stamps)
     finally:
         node.destroy_node()

@@ -36,6 +36,7 @@ from ..core.adaptive import DriveAdaptiveInverse, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
 from ..core.compensator import InverseBoucWen, ReferencePreview
 from ..core.plant import PlantParams
+from ..ros.joint_state import build
 
 _P = PlantParams()
 # Noise and lag of the default plant at the default 10 kHz lockstep rate.
@@ -230,7 +231,7 @@ class BoucWenCompensator(Node):
         if t_ns in self.sent:
             # A re-sent step (the plant re-sends a stalled one and the reference generator
             # follows): answer it again, e.g. for a controller that matched us late.
-            self.pub.publish(self.sent[t_ns])
+            self.pub.publish(self.sent[t_ns].cdr)
             return
         # Bounded by the plant's time as its references show it (lockstep: the /clock): a
         # forged reference ahead would make every real one look old (issue 22).
@@ -269,11 +270,11 @@ class BoucWenCompensator(Node):
     def _send(self, t_ns, y):
         y = self.preview.step(y)
         v = self.inverse.step(y)
-        msg = joint_state(t_ns, ('feedforward',), (y,), (v,))
+        msg = build(t_ns, ('feedforward',), (y,), (v,))    # CDR bytes: ros/joint_state.py
         self.sent[t_ns] = msg
         if len(self.sent) > 16:       # more than any lookahead: the oldest can go
             del self.sent[min(self.sent)]
-        self.pub.publish(msg)
+        self.pub.publish(msg.cdr)
 
 
 def main(args=None):

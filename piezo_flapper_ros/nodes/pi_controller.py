@@ -12,13 +12,14 @@ import math
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
+from .common import (entry, InputGuard, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      lockstep_subscription, MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param,
                      ParameterSet, REALTIME_RATE_HZ, run_node, STAMP_LEAD_S, StampBound,
                      StampBuffer, stamp_to_ns)
 from ..core import thesis
 from ..core.loop import LoopController, MODES, StampedLoop
 from ..core.pi import ANTIWINDUP, PIGains
+from ..ros.joint_state import build
 
 _G = PIGains()
 
@@ -158,7 +159,7 @@ class PIControllerNode(Node):
         if t_ns == self.stepper.last_ns and self.last_drive is not None:
             # The plant re-sent a stalled step: its drive was lost (e.g. the plant's
             # subscription matched us late). Answer it again; the state is not touched.
-            self.pub.publish(self.last_drive)
+            self.pub.publish(self.last_drive.cdr)
             return
         max_age = self.params['max_sample_age_s']
         if max_age > 0.0 and not self.sim_time:
@@ -265,8 +266,9 @@ class PIControllerNode(Node):
             self.guard.clear_fault()
         for d in (self.meas, self.refs, self.ffs, self.v_meas):
             d.drop_through(t_ns)
-        self.last_drive = joint_state(t_ns, ('drive',), effort=(u,))
-        self.pub.publish(self.last_drive)
+        # As CDR bytes: no JointState built per step (ros/joint_state.py).
+        self.last_drive = build(t_ns, ('drive',), effort=(u,))
+        self.pub.publish(self.last_drive.cdr)
 
 
 def main(args=None):

@@ -34,6 +34,7 @@ from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
 from ..core.rate_dependent import RateLaw
+from ..ros.joint_state import build, clock_cdr
 
 _D = PlantParams()
 _BW = BoucWenParams()
@@ -305,9 +306,7 @@ class PlantSimulator(Node):
         # controller) refuses stamps far ahead of its clock until the clock catches up.
         if self.clock_pub is not None and (force_clock or self.k >= self._next_clock_k):
             self._next_clock_k = self.k + self.clock_every
-            c = Clock()
-            ns_to_stamp(c.clock, t_ns)
-            self.clock_pub.publish(c)
+            self.clock_pub.publish(clock_cdr(t_ns))
         o = self.plant.output
         if not self.lockstep:
             self._pub_ns[t_ns] = time.time_ns()
@@ -315,10 +314,11 @@ class PlantSimulator(Node):
         # charge_drive: 1 while the stack is on charge drive (the adaptive compensator
         # keeps one estimate per drive and needs the drive of each sample, in step).
         charge = 1.0 if self.plant.drive_mode == 'charge' else 0.0
-        self.meas_pub.publish(joint_state(t_ns, MEASUREMENT_NAMES,
-                                          (o.strain_gauge, o.laser, charge,
-                                           (t_ns - self._t0_ns) * 1e-9),
-                                          (o.v_piezo,) * 4))
+        # CDR bytes, no JointState built per step (ros/joint_state.py).
+        self.meas_pub.publish(build(t_ns, MEASUREMENT_NAMES,
+                                    (o.strain_gauge, o.laser, charge,
+                                     (t_ns - self._t0_ns) * 1e-9),
+                                    (o.v_piezo,) * 4).cdr)
         for m in self._applied:
             self.applied_pub.publish(m)
         self._applied.clear()

@@ -19,12 +19,13 @@ import math
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
+from .common import (entry, InputGuard, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      lockstep_subscription, MAX_DISPLACEMENT_M, Param, ParameterSet,
                      REALTIME_RATE_HZ, run_node, run_origin_ns, STAMP_LEAD_S, StampBound,
                      stamp_to_ns)
 from ..core import thesis
 from ..core.signals import make_reference
+from ..ros.joint_state import build
 
 KINDS = ('sine', 'triangle', 'ramp', 'step', 'chirp')
 
@@ -164,13 +165,14 @@ class ReferenceGenerator(Node):
     def _message(self, t_ns):
         t = (t_ns - self.t0_ns) * 1e-9 - self.params['start_s']
         value = float(self.reference.value(max(t, 0.0)))
+        # CDR bytes with their fields, no JointState built per step (ros/joint_state.py).
         if self.reference.unit == 'm':
-            return joint_state(t_ns, ('reference',), position=(value,))
-        return joint_state(t_ns, ('reference',), effort=(value,))
+            return build(t_ns, ('reference',), position=(value,))
+        return build(t_ns, ('reference',), effort=(value,))
 
     def _publish(self, t_ns):
         msg = self._message(t_ns)
-        self.pub.publish(msg)
+        self.pub.publish(msg.cdr)
         self.last_sent_ns = t_ns
         self.sent[t_ns] = msg
         for k in [k for k in self.sent if k < t_ns - self.lookahead_ns]:
@@ -209,7 +211,7 @@ class ReferenceGenerator(Node):
             # waveform is a function of the stamp, so its steps are sent as if in order.
             for ahead in range(t_ns, t_ns + self.lookahead_ns + 1, self.step_ns):
                 msg = self.sent.get(ahead)
-                self.pub.publish(msg if msg is not None else self._message(ahead))
+                self.pub.publish((msg if msg is not None else self._message(ahead)).cdr)
             return
         self.last_meas_ns = t_ns
         for ahead in range(t_ns, t_ns + self.lookahead_ns + 1, self.step_ns):
