@@ -9,7 +9,10 @@ or a node is added or removed (rclpy tells an executor so through `wake()`). Eac
 wake-up re-adds the handles to the same wait set (rcl_wait clears the ones not ready),
 waits, and runs every ready callback directly, in this order: subscriptions (one
 message each, all queued when one has a backlog), services, clients, waitables (QoS
-event handlers), guard conditions, timers, then tasks. Subscriptions before timers: a
+event handlers), guard conditions, timers, then tasks. QoS events (incompatible QoS,
+matched; 34 handlers in the composed graph) are in the wait set at most every
+EVENT_PERIOD_NS of a busy loop, not at every wake-up: an event stays pending until
+taken, so its callback runs that much later at worst. Subscriptions before timers: a
 drive that arrived with a tick is taken before the tick (docs/performance.md named the
 opposite order as a cause of late drives).
 
@@ -66,6 +69,10 @@ MAX_TAKES_PER_WAKE = 100
 # limit could miss the shutdown (seen: an echo process that ignored SIGTERM). 10 empty
 # wake-ups a second cost an idle node ~1 ms of CPU per second.
 MAX_WAIT_NS = 100_000_000
+# QoS events join the wait set when this long has passed since they last did (and a
+# wait without them is cut to that): 34 adds and checks per wake-up were ~60 us of a
+# ~1 ms composed step (docs/performance.md); a status callback may well wait 10 ms.
+EVENT_PERIOD_NS = 10_000_000
 
 
 async def _await(coro):
@@ -84,10 +91,13 @@ class _Entities:
         self.guards = []        # (handle, GuardCondition or None for the executor's own)
         self.waitables = []     # any other Waitable, through the Waitable API
         self.events = []        # (event handle, EventHandler): QoS events, added directly
-        self.by_pointer = {}    # (kind, pointer) -> (handle, entity)
+        # kind -> {pointer: (handle, entity)}, one dict per kind: no key tuple per lookup.
+        self.by_pointer = {k: {} for k in ('subscription', 'service', 'client', 'timer',
+                                           'guard_condition')}
         self.wait_set = None
         self.backlog = set()    # subscriptions that had more than one message last time
         self.ready_before = set()
+        self.events_due_ns = 0  # monotonic ns from which the events join the wait again
 
     def finish(self):
         """Flat handle lists for the per-wake-up loop."""
@@ -299,27 +309,27 @@ class LeanExecutor(Executor):
                 h = enter(sub)
                 if h is not None:
                     ents.subs.append((h, sub))
-                    ents.by_pointer['subscription', h.pointer] = (h, sub)
+                    ents.by_pointer['subscription'][h.pointer] = (h, sub)
             for srv in node.services:
                 h = enter(srv)
                 if h is not None:
                     ents.services.append((h, srv))
-                    ents.by_pointer['service', h.pointer] = (h, srv)
+                    ents.by_pointer['service'][h.pointer] = (h, srv)
             for cli in node.clients:
                 h = enter(cli)
                 if h is not None:
                     ents.clients.append((h, cli))
-                    ents.by_pointer['client', h.pointer] = (h, cli)
+                    ents.by_pointer['client'][h.pointer] = (h, cli)
             for tmr in node.timers:
                 h = enter(tmr)
                 if h is not None:
                     ents.timers.append((h, tmr))
-                    ents.by_pointer['timer', h.pointer] = (h, tmr)
+                    ents.by_pointer['timer'][h.pointer] = (h, tmr)
             for gc in node.guards:
                 h = enter(gc)
                 if h is not None:
                     ents.guards.append((h, gc))
-                    ents.by_pointer['guard_condition', h.pointer] = (h, gc)
+                    ents.by_pointer['guard_condition'][h.pointer] = (h, gc)
             for w in node.waitables:
                 try:
                     w.__enter__()
@@ -359,6 +369,12 @@ class LeanExecutor(Executor):
     def _wait_and_run(self, timeout_ns):
         """Wait once; run what is ready; True when a callback of the nodes' ran."""
         ents = self._entities
+        now = time.monotonic_ns()
+        events = now >= ents.events_due_ns and ents.events
+        if events:
+            ents.events_due_ns = now + EVENT_PERIOD_NS
+        elif ents.events:
+            timeout_ns = min(timeout_ns, max(0, ents.events_due_ns - now))
         ws = ents.wait_set
         ws.clear_entities()
         add = ws.add_subscription
@@ -374,8 +390,9 @@ class LeanExecutor(Executor):
         add = ws.add_guard_condition
         for h in ents.guard_handles:
             add(h)
-        add = ws.add_event
-        event_index = [add(h) for h in ents.event_handles]
+        if events:
+            add = ws.add_event
+            event_index = [add(h) for h in ents.event_handles]
         for w in ents.waitables:
             w.add_to_wait_set(ws)
         try:
@@ -394,8 +411,9 @@ class LeanExecutor(Executor):
         ran = False
         ready = ws.get_ready_entities('subscription')
         backlog, before = ents.backlog, ents.ready_before
+        subs = by['subscription']
         for p in ready:
-            got = by.get(('subscription', p))
+            got = subs.get(p)
             if got is not None:
                 # Drained only when it had a backlog last time or is ready again at once:
                 # an empty take costs ~5 us, and in the loop a queue holds one message.
@@ -407,24 +425,25 @@ class LeanExecutor(Executor):
                 ran = ran or taken > 0
         ents.ready_before = set(ready)
         for p in ws.get_ready_entities('service'):
-            got = by.get(('service', p))
+            got = by['service'].get(p)
             if got is not None:
                 ran = self._serve(*got) or ran
         for p in (ws.get_ready_entities('client') if ents.clients else ()):
-            got = by.get(('client', p))
+            got = by['client'].get(p)
             if got is not None:
                 ran = self._take_response(*got) or ran
-        for k, (_, w) in zip(event_index, ents.events):
-            if ws.is_ready('event', k):
-                w._ready_to_take_data = True
-                self._run_waitable(w)
-                ran = True
+        if events:
+            for k, (_, w) in zip(event_index, ents.events):
+                if ws.is_ready('event', k):
+                    w._ready_to_take_data = True
+                    self._run_waitable(w)
+                    ran = True
         for w in ents.waitables:
             if w.is_ready(ws):
                 self._run_waitable(w)
                 ran = True
         for p in ws.get_ready_entities('guard_condition'):
-            got = by.get(('guard_condition', p))
+            got = by['guard_condition'].get(p)
             if got is not None:
                 # A node's guard (ShutdownSignals' among them) counts as work: spin_once
                 # returns so its caller can look at what the guard signalled.
@@ -433,7 +452,7 @@ class LeanExecutor(Executor):
                 if gc.callback:
                     self._result(gc.callback())
         for p in (ws.get_ready_entities('timer') if ents.timers else ()):
-            got = by.get(('timer', p))
+            got = by['timer'].get(p)
             if got is not None:
                 ran = self._call_timer(*got) or ran
         return self._run_tasks() or ran
