@@ -26,7 +26,7 @@ from . import config_path
 from .children import die_with_parent
 from .nodes.common import make_executor
 
-# A service request unanswered this long is sent again on a new client entity (Client._call).
+# A service request unanswered this long is sent again, on the same client (Client.call).
 RESEND_AFTER_S = 5.0
 NODES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator', 'pi_controller',
          'hysteresis_analyzer')
@@ -349,7 +349,8 @@ class Client:
             self.executor.spin_once(timeout_sec=poll)
         return True
 
-    def _call(self, srv_type, service, request, timeout):
+    def call(self, srv_type, service, request, timeout):
+        """Call a service; its response, or TimeoutError after `timeout` s (re-sent every 5 s)."""
         deadline = time.monotonic() + timeout
         key = (srv_type, service)
         cli = self._clients.get(key)
@@ -357,41 +358,49 @@ class Client:
             cli = self._clients[key] = self.node.create_client(srv_type, service)
         if not self.spin_until(cli.service_is_ready, timeout):
             raise TimeoutError(f'service {service} not available within {timeout} s')
-        while True:
-            future = cli.call_async(request)
-            left = deadline - time.monotonic()
-            if self.spin_until(future.done, min(left, RESEND_AFTER_S)):
-                return future.result()
-            if time.monotonic() >= deadline:
-                raise TimeoutError(f'service {service} did not answer within {timeout} s')
-            # A server SIGKILLed and started again under the same name: its old endpoints
-            # linger in discovery, and a request this client sent while matched only to
-            # them is never answered. A new client entity matches the live server
-            # (ros2cli makes one per call). The services used here are idempotent.
-            self.node.destroy_client(cli)
-            cli = self._clients[key] = self.node.create_client(srv_type, service)
-            self.spin_until(cli.service_is_ready, max(0.0, deadline - time.monotonic()))
+        # One client per service, the request re-sent on it: rmw_fastrtps drops a
+        # response ("client will not receive response") when the server has not matched
+        # the client's response reader shortly after the request came, which a new
+        # client invites at every attempt on a loaded host (a 60 s unanswered
+        # get_parameters). The same client's reader is matched by the next attempt; its
+        # writer reaches a server started again under the same name as soon as it is
+        # discovered. The services used here are idempotent; the first answer wins.
+        futures = []
+        try:
+            while True:
+                futures.append(cli.call_async(request))
+                left = deadline - time.monotonic()
+                if self.spin_until(lambda: any(f.done() for f in futures),
+                                   min(left, RESEND_AFTER_S)):
+                    return next(f for f in futures if f.done()).result()
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(f'service {service} did not answer within {timeout} s')
+                self.spin_until(cli.service_is_ready, max(0.0, deadline - time.monotonic()))
+        finally:
+            for f in futures:
+                if not f.done():
+                    cli.remove_pending_request(f)
 
     def set_parameters(self, node_fq, values, timeout=10.0):
         """Set parameters like `ros2 param set`: returns [(successful, reason)] per value."""
         req = SetParameters.Request()
         req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
-        res = self._call(SetParameters, f'{node_fq}/set_parameters', req, timeout)
+        res = self.call(SetParameters, f'{node_fq}/set_parameters', req, timeout)
         return [(r.successful, r.reason) for r in res.results]
 
     def set_parameters_atomically(self, node_fq, values, timeout=10.0):
         """Set several parameters all-or-nothing: returns (successful, reason)."""
         req = SetParametersAtomically.Request()
         req.parameters = [Parameter(k, value=v).to_parameter_msg() for k, v in values.items()]
-        res = self._call(SetParametersAtomically, f'{node_fq}/set_parameters_atomically', req,
-                         timeout)
+        res = self.call(SetParametersAtomically, f'{node_fq}/set_parameters_atomically', req,
+                        timeout)
         return res.result.successful, res.result.reason
 
     def get_parameters(self, node_fq, names, timeout=10.0):
         """Get parameters like `ros2 param get`: returns {name: python value}."""
         req = GetParameters.Request()
         req.names = list(names)
-        res = self._call(GetParameters, f'{node_fq}/get_parameters', req, timeout)
+        res = self.call(GetParameters, f'{node_fq}/get_parameters', req, timeout)
         return {n: Parameter.from_parameter_msg(ParameterMsg(name=n, value=v)).value
                 for n, v in zip(names, res.values)}
 

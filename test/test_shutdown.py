@@ -99,6 +99,13 @@ def _spawn(node, *params):
                             stderr=subprocess.PIPE, text=True)
 
 
+def _kill(p):
+    # A node whose test failed before stopping it must not outlive the test.
+    if p.poll() is None:
+        p.kill()
+        p.communicate()
+
+
 def _stop(p, sig):
     t0 = time.monotonic()
     p.send_signal(sig)
@@ -118,9 +125,12 @@ def test_idle_node_stops_cleanly_every_time(sig):
     try:
         for i in range(6):
             p = _spawn('pi_controller', f'kp:={1.0e5 + i}')
-            got = client.get_parameters('/pi_controller', ['kp'], timeout=60.0)
-            assert got['kp'] == 1.0e5 + i
-            rc, err, elapsed = _stop(p, sig)
+            try:
+                got = client.get_parameters('/pi_controller', ['kp'], timeout=60.0)
+                assert got['kp'] == 1.0e5 + i
+                rc, err, elapsed = _stop(p, sig)
+            finally:
+                _kill(p)
             assert rc == 0 and 'Traceback' not in err, err
             times.append(elapsed)
     finally:
@@ -135,9 +145,12 @@ def test_busy_node_stops_cleanly():
     try:
         for _ in range(3):
             p = _spawn('plant_simulator', 'time_mode:=realtime')
-            client.get_parameters('/plant_simulator', ['time_mode'], timeout=60.0)
-            time.sleep(0.3)   # not synchronisation: let it run some ticks before the signal
-            rc, err, _ = _stop(p, signal.SIGTERM)
+            try:
+                client.get_parameters('/plant_simulator', ['time_mode'], timeout=60.0)
+                time.sleep(0.3)   # not synchronisation: let it run some ticks first
+                rc, err, _ = _stop(p, signal.SIGTERM)
+            finally:
+                _kill(p)
             assert rc == 0 and 'Traceback' not in err, err
     finally:
         client.close()

@@ -138,6 +138,11 @@ def snapshot_parameters(source, node_names=(), timeout=5.0, skip_missing=False):
             return _spin_node_until(node, pred, max(0.0, deadline - time.monotonic()))
 
     def call(srv_type, service, request):
+        if hasattr(source, 'call') and hasattr(source, 'node'):
+            # A graph.Client: its clients are kept and re-send an unanswered request
+            # (a new client per call invites a dropped response on a loaded host).
+            return source.call(srv_type, service, request,
+                               max(0.0, deadline - time.monotonic()))
         cli = node.create_client(srv_type, service)
         try:
             if not until(cli.service_is_ready):
