@@ -17,7 +17,6 @@ from mcap_ros2.decoder import DecoderFactory
 import pytest
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import JointState
@@ -31,7 +30,7 @@ from piezo_flapper_ros.bag.reader import (decode_joint_state, encode_joint_state
 from piezo_flapper_ros.bag.recorder import (BagRecorder, RecorderError, snapshot_parameters,
                                             write_bag)
 from piezo_flapper_ros.graph import Client, Graph, graph_parameters
-from piezo_flapper_ros.nodes.common import stamp_to_ns
+from piezo_flapper_ros.nodes.common import make_executor, stamp_to_ns
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 10000.0                     # Hz, control rate of the runs
@@ -200,7 +199,8 @@ class Publisher:
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=int(os.environ['ROS_DOMAIN_ID']))
         self.node = rclpy.create_node('test_publisher', context=self.ctx)
-        self.executor = SingleThreadedExecutor(context=self.ctx)
+        # The package's executor, as every node of the graph and the recorder have.
+        self.executor = make_executor(self.ctx)
         self.executor.add_node(self.node)
         self.pub = self.node.create_publisher(JointState, '/measurement', KEEP_ALL)
         self.status = {}
@@ -219,6 +219,8 @@ class Publisher:
         return True
 
     def close(self):
+        # LeanExecutor keeps the node's handles entered: it lets go of them first.
+        self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.ctx)
 
