@@ -36,7 +36,7 @@ from ..core.adaptive import DriveAdaptiveInverse, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
 from ..core.compensator import InverseBoucWen, ReferencePreview
 from ..core.plant import PlantParams
-from ..ros.joint_state import build
+from ..ros.joint_state import build, decoding
 
 _P = PlantParams()
 # Noise and lag of the default plant at the default 10 kHz lockstep rate.
@@ -122,8 +122,11 @@ class BoucWenCompensator(Node):
         self.ref_stamps = deque(maxlen=v['adaptive_delay_steps'] + 1)
         self.waiting = []       # (stamp ns, displacement m) references held for their data
         self.estimate_pub = self.create_publisher(JointState, 'compensator_estimate', 10)
-        lockstep_subscription(self, JointState, 'reference', self._on_reference
-                              if self.bound.sim_time else self._on_reference_info)
+        # Raw: read from the CDR without building a JointState (ros/joint_state.py).
+        sim = self.bound.sim_time
+        lockstep_subscription(self, JointState, 'reference', decoding(
+            self._on_reference if sim else self._on_reference_info, self.guard.reject,
+            not sim), raw=True)
         # Only an adaptive compensator needs the measurement: the fixed one costs the
         # lockstep loop no extra delivery per step.
         self.meas_sub = None
@@ -132,8 +135,9 @@ class BoucWenCompensator(Node):
 
     def _subscribe_measurement(self):
         if self.meas_sub is None:
-            self.meas_sub = lockstep_subscription(self, JointState, 'measurement',
-                                                  self._on_measurement)
+            self.meas_sub = lockstep_subscription(
+                self, JointState, 'measurement',
+                decoding(self._on_measurement, self.guard.reject), raw=True)
 
     def _make_inverse(self, v):
         if v['adaptive']:

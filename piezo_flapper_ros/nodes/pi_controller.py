@@ -19,7 +19,7 @@ from .common import (entry, InputGuard, LOCKSTEP_RATE_HZ, lockstep_publisher,
 from ..core import thesis
 from ..core.loop import LoopController, MODES, StampedLoop
 from ..core.pi import ANTIWINDUP, PIGains
-from ..ros.joint_state import build
+from ..ros.joint_state import build, decoding
 
 _G = PIGains()
 
@@ -121,13 +121,14 @@ class PIControllerNode(Node):
         self.guard = InputGuard(self, diagnostics=True)
         self.pub = lockstep_publisher(self, JointState, 'drive')
         # Real time: with the message info, for the time each message was published.
+        # Raw: read from the CDR without building a JointState (ros/joint_state.py).
         info = not self.sim_time
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement_info
-                              if info else self._on_measurement)
-        lockstep_subscription(self, JointState, 'reference', self._on_reference_info
-                              if info else self._on_reference)
-        lockstep_subscription(self, JointState, 'feedforward', self._on_feedforward_info
-                              if info else self._on_feedforward)
+        for topic, plain, with_info in (
+                ('measurement', self._on_measurement, self._on_measurement_info),
+                ('reference', self._on_reference, self._on_reference_info),
+                ('feedforward', self._on_feedforward, self._on_feedforward_info)):
+            lockstep_subscription(self, JointState, topic, decoding(
+                with_info if info else plain, self.guard.reject, info), raw=True)
 
     def _validate(self, merged):
         if 0.0 < merged['control_rate_hz'] < 10.0:

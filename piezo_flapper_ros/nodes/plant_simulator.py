@@ -34,7 +34,7 @@ from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
 from ..core.rate_dependent import RateLaw
-from ..ros.joint_state import build, clock_cdr
+from ..ros.joint_state import build, clock_cdr, decoding
 
 _D = PlantParams()
 _BW = BoucWenParams()
@@ -249,13 +249,16 @@ class PlantSimulator(Node):
         self.applied_pub = (lockstep_publisher(self, JointState, 'applied_drive')
                             if self.params['publish_applied'] else None)
         self._applied = []           # applied_drive messages, sent after the sample
+        # Raw: read from the CDR without building a JointState (ros/joint_state.py).
         if self.lockstep:
-            lockstep_subscription(self, JointState, 'drive', self._on_drive)
+            lockstep_subscription(self, JointState, 'drive',
+                                  decoding(self._on_drive, self._refuse), raw=True)
         else:
             # With the message info: a drive is judged by when the middleware received
             # it, not by when this executor got round to it.
+            self._drive_cb = decoding(self._on_drive_info, self._refuse, True)
             self.drive_sub = lockstep_subscription(self, JointState, 'drive',
-                                                   self._on_drive_info)
+                                                   self._drive_cb, raw=True)
         self.stamp_ns = 0
         self._t0_ns = 0
         self.clock_every = max(1, int(round(self.params['clock_period_s'] / self.dt)))
@@ -418,6 +421,10 @@ class PlantSimulator(Node):
         self._step_wall = _monotonic()
         self._publish_diagnostics(self._t_ns())
 
+    def _refuse(self, kind):
+        # Bytes on `drive` that are no JointState: a command refused, as an out-of-range one.
+        self.counts['rejected_commands'] += 1
+
     def _on_drive(self, msg):
         v = entry(msg, 'drive', 'effort')
         if not (math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V):
@@ -468,7 +475,7 @@ class PlantSimulator(Node):
                 return
             if taken is None:
                 return
-            self._on_drive_info(*taken)
+            self._drive_cb(*taken)
 
     def _realtime_tick(self, info: TimerInfo = None):
         """Step the plant up to the latest grid point of the wall clock (docs/performance.md).

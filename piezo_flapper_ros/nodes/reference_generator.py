@@ -25,7 +25,7 @@ from .common import (entry, InputGuard, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      stamp_to_ns)
 from ..core import thesis
 from ..core.signals import make_reference
-from ..ros.joint_state import build
+from ..ros.joint_state import build, decoding
 
 KINDS = ('sine', 'triangle', 'ramp', 'step', 'chirp')
 
@@ -147,8 +147,10 @@ class ReferenceGenerator(Node):
         self.bound = StampBound(self, sim, self.params['max_stamp_lead_s'])
         self.guard = InputGuard(self, diagnostics=True)
         self.pub = lockstep_publisher(self, JointState, 'reference')
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement if sim
-                              else self._on_measurement_info)
+        # Raw: read from the CDR without building a JointState (ros/joint_state.py).
+        lockstep_subscription(self, JointState, 'measurement', decoding(
+            self._on_measurement if sim else self._on_measurement_info, self.guard.reject,
+            not sim), raw=True)
 
     def _validate(self, merged):
         if 0.0 < merged['control_rate_hz'] < 10.0:
