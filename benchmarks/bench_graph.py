@@ -195,7 +195,7 @@ def lockstep(steps, processes, kind, record=False):
         recorder = thread = None
         try:
             graph.start()
-            col = Collector(client, '', ('measurement',))
+            col = Collector(client, '', ('measurement',), raw=True)     # as experiment.run
             client.wait_for_graph(graph, 60.0)
             if record:
                 from piezo_flapper_ros.bag.recorder import BagRecorder

@@ -194,7 +194,9 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     t_wall = time.monotonic()
     try:
         graph.start()
-        collector = Collector(client, '', ('measurement',))
+        # Raw: the runner takes the bytes and only their stamp during the run (composed,
+        # its thread shares the interpreter with the nodes'); deserialised when read.
+        collector = Collector(client, '', ('measurement',), raw=True)
         client.wait_for_graph(graph, timeout=60.0)
         parameters = snapshot_parameters(client, [graph.fq(n) for n in graph.nodes])
         recorder = BagRecorder(rec.node, bag_path,
