@@ -56,7 +56,7 @@ def test_decode_reads_rclpys_serialisation_bit_for_bit():
     m = JointState(name=['x', 'yy'], position=[1.0, 2.0], velocity=[3.0], effort=[4.0, 5.0])
     m.header.frame_id = 'frame'
     s = decode(serialize_message(m))
-    assert s.name == ['x', 'yy'] and s.position == (1.0, 2.0) and s.effort == (4.0, 5.0)
+    assert s.name == ('x', 'yy') and s.position == (1.0, 2.0) and s.effort == (4.0, 5.0)
 
 
 def test_bytes_that_are_no_joint_state_raise_value_error_only():
@@ -90,6 +90,26 @@ def test_decoding_callback_refuses_malformed_bytes_and_passes_samples_on():
     decoding(lambda m, info: with_info.append((m.stamp_ns, info)), refused.append,
              with_info=True)(build(5, ('x',), (1.0,)).cdr, {'source_timestamp': 7})
     assert with_info == [(5, {'source_timestamp': 7})]
+
+
+def test_the_fast_reader_takes_only_its_own_layout():
+    # After one message, a subscription reads the same layout with one unpack; anything
+    # else (other names, lengths, rclpy's own bytes) must still decode exactly.
+    got = []
+    on = decoding(got.append, got.append)
+    names = CASES[0][0]
+    for k, (n, pos, eff) in enumerate([CASES[0], CASES[0], (names, (1.0, 2.0, 3.0, 4.0),
+                                       (5.0,) * 4), CASES[1], CASES[0]]):
+        on(build(STAMP_NS + k, n, pos, eff).cdr)
+        on(serialize_message(joint_state(STAMP_NS + k, n, pos, eff)))
+        for s in got[-2:]:
+            assert s.stamp_ns == STAMP_NS + k and tuple(s.name) == tuple(n)
+            assert _bits(s.position) == _bits(pos) and _bits(s.effort) == _bits(eff)
+    assert len(got) == 10
+    # Same length and layout, another name of as many letters: not taken as the first.
+    on(build(1, ('reference',), (1.0,)).cdr)
+    on(build(2, ('referencf',), (2.0,)).cdr)
+    assert got[-1].name == ('referencf',) and got[-1].position == (2.0,)
 
 
 def test_clock_bytes():

@@ -45,14 +45,11 @@ class Sample:
         return _Header(_Stamp(sec, nanosec))
 
 
-def _layout(names, n_position, n_effort):
+def _chunks(names, n_position, n_effort):
     # XCDR1: each primitive aligned to its size from the payload's start (after the
-    # encapsulation header). Everything between the stamp and the arrays is the same
-    # in every message of these names and lengths: packed once, as bytes.
-    key = (names, n_position, n_effort)
-    packer = _LAYOUTS.get(key)
-    if packer is not None:
-        return packer
+    # encapsulation header). Everything between the stamp and the arrays is the same in
+    # every message of these names and lengths: the constant chunks around the non-empty
+    # arrays, with their offsets in the whole message.
     out = bytearray()
 
     def pad(n):
@@ -77,15 +74,25 @@ def _layout(names, n_position, n_effort):
         u32(n)
         if n:
             pad(8)
-            chunks.append(bytes(out[start:]))
+            chunks.append((4 + start, bytes(out[start:])))
             out.extend(b'\x00' * 8 * n)
             start = len(out)
 
     array(n_position)
     u32(0)                                  # velocity: none
     array(n_effort)
-    chunks.append(bytes(out[start:]))
-    arrays = [n for n in (n_position, n_effort) if n]
+    chunks.append((4 + start, bytes(out[start:])))
+    return chunks, [n for n in (n_position, n_effort) if n], 4 + len(out)
+
+
+def _layout(names, n_position, n_effort):
+    # The packer of such messages: one struct.pack of the stamp, chunks and values.
+    key = (names, n_position, n_effort)
+    packer = _LAYOUTS.get(key)
+    if packer is not None:
+        return packer
+    chunks, arrays, _ = _chunks(names, n_position, n_effort)
+    chunks = [c for _, c in chunks]
     fmt = '<4siI' + ''.join(f'{len(c)}s{n}d' for c, n in zip(chunks, arrays)) \
         + f'{len(chunks[-1])}s'
     pack = struct.Struct(fmt).pack
@@ -102,6 +109,54 @@ def _layout(names, n_position, n_effort):
             return pack(_ENCAPSULATION, sec, nanosec, chunks[0])
     _LAYOUTS[key] = packer
     return packer
+
+
+class _Reader:
+    """Read messages laid out exactly as `build` writes them for one names and lengths.
+
+    A subscription gets one layout from its publisher: checking the message's length and
+    constant chunks (names, counts, zeroed padding) and unpacking stamp and values in
+    one call costs a fraction of the general decode, which every other message takes.
+    """
+
+    def __init__(self, names, n_position, n_effort):
+        chunks, arrays, self.length = _chunks(names, n_position, n_effort)
+        self.names = tuple(names)
+        self.checks = [(at, at + len(c), c) for at, c in chunks if c]
+        self.n_position = n_position
+        self.unpack = struct.Struct(
+            '<4xiI' + ''.join(f'{len(c)}x{n}d' for (_, c), n in zip(chunks, arrays))
+            + f'{len(chunks[-1][1])}x').unpack_from
+
+    def read(self, raw):
+        """Return the Sample of raw, or None when it is not laid out this way."""
+        if len(raw) != self.length:
+            return None
+        for a, b, chunk in self.checks:
+            if raw[a:b] != chunk:
+                return None
+        v = self.unpack(raw)
+        s = Sample()
+        s.stamp_ns = v[0] * 1_000_000_000 + v[1]
+        s.name = self.names
+        n = 2 + self.n_position
+        s.position = v[2:n]
+        s.effort = v[n:]
+        s.cdr = raw
+        return s
+
+
+_READERS = {}
+
+
+def _reader(sample):
+    key = (sample.name, len(sample.position), len(sample.effort))
+    r = _READERS.get(key)
+    if r is None:
+        if len(_READERS) > 64:      # a publisher changing names all the time
+            _READERS.clear()
+        r = _READERS[key] = _Reader(*key)
+    return r
 
 
 def build(ns, names, position=(), effort=()):
@@ -170,7 +225,7 @@ def decode(raw):
         raise ValueError(f'not a JointState: {e}') from None
     s = Sample()
     s.stamp_ns = sec * 1_000_000_000 + nanosec
-    s.name = names
+    s.name = tuple(names)
     s.position = arrays[0]
     s.effort = arrays[2]
     s.cdr = raw
@@ -186,7 +241,13 @@ def decoding(on_message, reject, with_info=False):
     malformed input is. with_info: the callback takes (message, MessageInfo), as
     rclpy's does.
     """
+    reader = None
+
     def sample(data):
+        nonlocal reader
+        msg = reader.read(data) if reader is not None else None
+        if msg is not None:
+            return msg
         try:
             msg = decode(data)
         except ValueError:
@@ -195,7 +256,10 @@ def decoding(on_message, reject, with_info=False):
         if msg is None:
             from rclpy.serialization import deserialize_message
             from sensor_msgs.msg import JointState
-            msg = deserialize_message(data, JointState)
+            return deserialize_message(data, JointState)
+        # The next message of this layout, as `build` writes it, is read fast; any other
+        # (a frame_id, a velocity, rclpy's unzeroed padding) comes here again.
+        reader = _reader(msg)
         return msg
 
     if with_info:
