@@ -70,8 +70,8 @@ MAX_TAKES_PER_WAKE = 100
 # wake-ups a second cost an idle node ~1 ms of CPU per second.
 MAX_WAIT_NS = 100_000_000
 # QoS events join the wait set when this long has passed since they last did (and a
-# wait without them is cut to that): 34 adds and checks per wake-up were ~60 us of a
-# ~1 ms composed step (docs/performance.md); a status callback may well wait 10 ms.
+# wait without them is cut to that): adding and checking the composed graph's 34 at each
+# wake-up took ~4 % of its thread's CPU (profiled); a status callback may wait 10 ms.
 EVENT_PERIOD_NS = 10_000_000
 
 
