@@ -12,13 +12,14 @@ import math
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, InputGuard, joint_state, LOCKSTEP_RATE_HZ, lockstep_publisher,
+from .common import (entry, InputGuard, LOCKSTEP_RATE_HZ, lockstep_publisher,
                      lockstep_subscription, MAX_DISPLACEMENT_M, MAX_VOLTAGE_V, Param,
                      ParameterSet, REALTIME_RATE_HZ, run_node, STAMP_LEAD_S, StampBound,
                      StampBuffer, stamp_to_ns)
 from ..core import thesis
 from ..core.loop import LoopController, MODES, StampedLoop
 from ..core.pi import ANTIWINDUP, PIGains
+from ..ros.joint_state import build, decoding
 
 _G = PIGains()
 
@@ -120,13 +121,14 @@ class PIControllerNode(Node):
         self.guard = InputGuard(self, diagnostics=True)
         self.pub = lockstep_publisher(self, JointState, 'drive')
         # Real time: with the message info, for the time each message was published.
+        # Raw: read from the CDR without building a JointState (ros/joint_state.py).
         info = not self.sim_time
-        lockstep_subscription(self, JointState, 'measurement', self._on_measurement_info
-                              if info else self._on_measurement)
-        lockstep_subscription(self, JointState, 'reference', self._on_reference_info
-                              if info else self._on_reference)
-        lockstep_subscription(self, JointState, 'feedforward', self._on_feedforward_info
-                              if info else self._on_feedforward)
+        for topic, plain, with_info in (
+                ('measurement', self._on_measurement, self._on_measurement_info),
+                ('reference', self._on_reference, self._on_reference_info),
+                ('feedforward', self._on_feedforward, self._on_feedforward_info)):
+            lockstep_subscription(self, JointState, topic, decoding(
+                with_info if info else plain, self.guard.reject, info), raw=True)
 
     def _validate(self, merged):
         if 0.0 < merged['control_rate_hz'] < 10.0:
@@ -158,7 +160,7 @@ class PIControllerNode(Node):
         if t_ns == self.stepper.last_ns and self.last_drive is not None:
             # The plant re-sent a stalled step: its drive was lost (e.g. the plant's
             # subscription matched us late). Answer it again; the state is not touched.
-            self.pub.publish(self.last_drive)
+            self.pub.publish(self.last_drive.cdr)
             return
         max_age = self.params['max_sample_age_s']
         if max_age > 0.0 and not self.sim_time:
@@ -282,8 +284,9 @@ class PIControllerNode(Node):
             self.guard.clear_fault()
         for d in (self.meas, self.refs, self.ffs, self.v_meas):
             d.drop_through(t_ns)
-        self.last_drive = joint_state(t_ns, ('drive',), effort=(u,))
-        self.pub.publish(self.last_drive)
+        # As CDR bytes: no JointState built per step (ros/joint_state.py).
+        self.last_drive = build(t_ns, ('drive',), effort=(u,))
+        self.pub.publish(self.last_drive.cdr)
 
 
 def main(args=None):

@@ -34,6 +34,7 @@ from ..core.bouc_wen import BoucWenParams
 from ..core.drive_select import DriveSelectParams
 from ..core.plant import AMPLIFIER_MODES, Plant, PlantParams
 from ..core.rate_dependent import RateLaw
+from ..ros.joint_state import build, clock_cdr, decoding
 
 _D = PlantParams()
 _BW = BoucWenParams()
@@ -248,13 +249,16 @@ class PlantSimulator(Node):
         self.applied_pub = (lockstep_publisher(self, JointState, 'applied_drive')
                             if self.params['publish_applied'] else None)
         self._applied = []           # applied_drive messages, sent after the sample
+        # Raw: read from the CDR without building a JointState (ros/joint_state.py).
         if self.lockstep:
-            lockstep_subscription(self, JointState, 'drive', self._on_drive)
+            lockstep_subscription(self, JointState, 'drive',
+                                  decoding(self._on_drive, self._refuse), raw=True)
         else:
             # With the message info: a drive is judged by when the middleware received
             # it, not by when this executor got round to it.
+            self._drive_cb = decoding(self._on_drive_info, self._refuse, True)
             self.drive_sub = lockstep_subscription(self, JointState, 'drive',
-                                                   self._on_drive_info)
+                                                   self._drive_cb, raw=True)
         self.stamp_ns = 0
         self._t0_ns = 0
         self.clock_every = max(1, int(round(self.params['clock_period_s'] / self.dt)))
@@ -305,9 +309,7 @@ class PlantSimulator(Node):
         # controller) refuses stamps far ahead of its clock until the clock catches up.
         if self.clock_pub is not None and (force_clock or self.k >= self._next_clock_k):
             self._next_clock_k = self.k + self.clock_every
-            c = Clock()
-            ns_to_stamp(c.clock, t_ns)
-            self.clock_pub.publish(c)
+            self.clock_pub.publish(clock_cdr(t_ns))
         o = self.plant.output
         if not self.lockstep:
             self._pub_ns[t_ns] = time.time_ns()
@@ -315,10 +317,11 @@ class PlantSimulator(Node):
         # charge_drive: 1 while the stack is on charge drive (the adaptive compensator
         # keeps one estimate per drive and needs the drive of each sample, in step).
         charge = 1.0 if self.plant.drive_mode == 'charge' else 0.0
-        self.meas_pub.publish(joint_state(t_ns, MEASUREMENT_NAMES,
-                                          (o.strain_gauge, o.laser, charge,
-                                           (t_ns - self._t0_ns) * 1e-9),
-                                          (o.v_piezo,) * 4))
+        # CDR bytes, no JointState built per step (ros/joint_state.py).
+        self.meas_pub.publish(build(t_ns, MEASUREMENT_NAMES,
+                                    (o.strain_gauge, o.laser, charge,
+                                     (t_ns - self._t0_ns) * 1e-9),
+                                    (o.v_piezo,) * 4).cdr)
         for m in self._applied:
             self.applied_pub.publish(m)
         self._applied.clear()
@@ -418,6 +421,10 @@ class PlantSimulator(Node):
         self._step_wall = _monotonic()
         self._publish_diagnostics(self._t_ns())
 
+    def _refuse(self, kind):
+        # Bytes on `drive` that are no JointState: a command refused, as an out-of-range one.
+        self.counts['rejected_commands'] += 1
+
     def _on_drive(self, msg):
         v = entry(msg, 'drive', 'effort')
         if not (math.isfinite(v) and abs(v) <= MAX_VOLTAGE_V):
@@ -468,7 +475,7 @@ class PlantSimulator(Node):
                 return
             if taken is None:
                 return
-            self._on_drive_info(*taken)
+            self._drive_cb(*taken)
 
     def _realtime_tick(self, info: TimerInfo = None):
         """Step the plant up to the latest grid point of the wall clock (docs/performance.md).
