@@ -2,30 +2,18 @@
 
 import glob
 import os
+import runpy
 import sys
 
 from setuptools import find_packages, setup
 
 package_name = 'piezo_flapper_ros'
 
-# One entry per executable: ros2 run piezo_flapper_ros <name>
-executables = {
-    'reference_generator': 'piezo_flapper_ros.nodes.reference_generator:main',
-    'bouc_wen_compensator': 'piezo_flapper_ros.nodes.bouc_wen_compensator:main',
-    'pi_controller': 'piezo_flapper_ros.nodes.pi_controller:main',
-    'plant_simulator': 'piezo_flapper_ros.nodes.plant_simulator:main',
-    'hysteresis_analyzer': 'piezo_flapper_ros.nodes.hysteresis_analyzer:main',
-    'recorder': 'piezo_flapper_ros.nodes.recorder:main',
-    'analyze': 'piezo_flapper_ros.analyze:main',
-    'experiment': 'piezo_flapper_ros.experiment:main',
-    'campaign': 'piezo_flapper_ros.campaign:main',
-    'design_check': 'piezo_flapper_ros.design_check:main',
-    'identify': 'piezo_flapper_ros.identify:main',
-    'tune': 'piezo_flapper_ros.tune:main',
-    'load_params': 'piezo_flapper_ros.load_params:main',
-    'hardware_bridge': 'piezo_flapper_ros.nodes.hardware_bridge:main',
-    'target_emulator': 'piezo_flapper_ros.nodes.target_emulator:main',
-}
+# One entry per executable (ros2 run piezo_flapper_ros <name>), from the package's one table;
+# read by path, as the package is not installed yet.
+_table = runpy.run_path(os.path.join(os.path.dirname(os.path.abspath(__file__)), package_name,
+                                     'executables.py'))
+executables = _table['EXECUTABLES']
 
 
 def lib_wrappers():
@@ -72,6 +60,6 @@ setup(
                 'Temelturk (METU, 2018): Bouc-Wen plant, inverse compensator, PI, bags.',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': [f'{name} = {target}' for name, target in executables.items()],
+        'console_scripts': _table['console_scripts'](),
     },
 )

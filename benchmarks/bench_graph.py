@@ -41,8 +41,8 @@ from sensor_msgs.msg import JointState
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from piezo_flapper_ros.graph import (Client, Collector, Graph, graph_parameters,  # noqa: E402
-                                     run_lockstep)
+from piezo_flapper_ros.runner.graph import (Client, Collector, Graph,  # noqa: E402
+                                            graph_parameters, run_lockstep)
 from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,  # noqa: E402
                                             lockstep_subscription, make_executor)
 

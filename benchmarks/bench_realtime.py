@@ -115,7 +115,7 @@ def run(seconds, rate, analyzer, tmp):
     if not os.path.exists(key_file):
         from piezo_flapper_ros.bridge.keys import write_key_file
         write_key_file(key_file)
-    target = _popen([sys.executable, '-m', 'piezo_flapper_ros.bridge.target', '--port', '0',
+    target = _popen([sys.executable, '-m', 'piezo_flapper_ros.cli.target_emulator', '--port', '0',
                      '--key-file', key_file,
                      '--rate', str(rate), '--stats', stats, '--record-ticks'],
                     stdout=subprocess.PIPE, text=True)
@@ -224,7 +224,7 @@ def run(seconds, rate, analyzer, tmp):
 def run_graph(seconds, rate, processes):
     """Run the five nodes in real time (plant_simulator clock); return its counters."""
     from diagnostic_msgs.msg import DiagnosticArray
-    from piezo_flapper_ros.graph import Client, Graph, graph_parameters
+    from piezo_flapper_ros.runner.graph import Client, Graph, graph_parameters
     from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
     stroke = thesis.CLOSED_LOOP_STROKE_M
     gains = REALTIME_GAINS[500.0 if rate <= 500.0 else 1000.0]

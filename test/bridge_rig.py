@@ -20,9 +20,9 @@ import yaml
 
 from piezo_flapper_ros.bridge.keys import write_key_file
 from piezo_flapper_ros.bridge.safety import START_GRACE_S
-from piezo_flapper_ros.children import die_with_parent
+from piezo_flapper_ros.runner.children import die_with_parent
 from piezo_flapper_ros.core import thesis
-from piezo_flapper_ros.graph import Client, Collector, Graph
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph
 from piezo_flapper_ros.nodes import pi_controller, reference_generator
 from piezo_flapper_ros.nodes.common import stamp_to_ns
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
@@ -97,7 +97,7 @@ class Target:
 
     def __init__(self, tmp_path, *args, port=0, name='target'):
         self.stats_path = tmp_path / f'{name}_stats.json'
-        cmd = [sys.executable, '-m', 'piezo_flapper_ros.bridge.target', '--port', str(port),
+        cmd = [sys.executable, '-m', 'piezo_flapper_ros.cli.target_emulator', '--port', str(port),
                '--rate', str(RATE), '--internal-rate', str(INTERNAL_RATE_HZ),
                '--stats', str(self.stats_path), '--key-file', str(key_file_for(tmp_path)), *args]
         self.proc = start_process(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -37,7 +37,7 @@ import signal
 import subprocess
 import time
 
-from piezo_flapper_ros.children import die_with_parent
+from piezo_flapper_ros.runner.children import die_with_parent
 
 PREFIX = 'pfr'
 DEFAULT_SUBNET = '10.213.0.0/24'

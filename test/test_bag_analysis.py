@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from piezo_flapper_ros import analyze as cli
+from piezo_flapper_ros.bag import report
+from piezo_flapper_ros.cli import analyze as cli
 from piezo_flapper_ros.bag import analysis
 from piezo_flapper_ros.bag.reader import decode_joint_state, encode_joint_state, open_bag
 from piezo_flapper_ros.bag.recorder import write_bag
@@ -200,7 +201,7 @@ def test_online_figures_compare_on_the_cycles_the_bag_holds_whole(tmp_path):
     assert [c['index'] for c in rep['cycles']] == [1, 2, 3, 4]
     assert on['cycles'] == 5 and on['compared'] == 4 and on['online_only'] == [0]
     assert on['agrees'] is True and on['max_relative_difference'] == 0.0
-    line = [ln for ln in cli.report_markdown(rep).splitlines() if ln.startswith('Online')]
+    line = [ln for ln in report.report_markdown(rep).splitlines() if ln.startswith('Online')]
     assert line == ['Online analyzer: 5 cycles, agrees on 4 (max relative difference 0). '
                     'Cycle 0: online only (not complete in the bag: it joined mid-run).']
     # A real difference still shows: cycle 2's figure off by 1e-6 relative.
@@ -441,7 +442,7 @@ def test_bad_bags_exit_2_with_one_line(tmp_path, capsys):
 def test_bad_bag_as_a_process_prints_no_traceback(tmp_path):
     bags = _bad_bags(tmp_path)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    p = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.analyze',
+    p = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.cli.analyze',
                         str(bags['truncated closed bag'])], capture_output=True, text=True,
                        timeout=120, env=dict(os.environ, PYTHONPATH=root), check=False)
     assert p.returncode == 2
@@ -484,7 +485,7 @@ def _diagnostics(t_ns, statuses):
 
 
 def test_drive_status_and_final_estimate_become_numbers_checks_can_test(tmp_path):
-    from piezo_flapper_ros.experiment import evaluate_checks
+    from piezo_flapper_ros.runner.experiment import evaluate_checks
     msgs, *_ = sine_run()
     end = msgs[-1][1]
     plant = {'steps': '5000', 'drive_f_hz': '99.7', 'rate_f_eq_hz': '98.1'}
@@ -524,7 +525,7 @@ def test_drive_status_and_final_estimate_become_numbers_checks_can_test(tmp_path
                               {'metric': 'handover_max_step_v', 'max': 0.2},
                               {'metric': 'estimate_count', 'min': 1}], rep)
     assert [c['passed'] for c in checks] == [True, False, True]
-    assert '| last drive mode | charge |' in cli.report_markdown(rep)
+    assert '| last drive mode | charge |' in report.report_markdown(rep)
 
 
 @pytest.mark.parametrize('kind,settings,want', [
@@ -546,4 +547,4 @@ def test_report_md_prints_only_the_settings_that_apply(kind, settings, want):
     rep['settings'].update(settings)
     if kind == 'chirp':
         rep['chirp'] = {'band_hz': [9.0, 292.0]}
-    assert cli._settings_line(rep) == want
+    assert report._settings_line(rep) == want

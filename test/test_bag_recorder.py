@@ -25,12 +25,12 @@ import yaml
 
 from piezo_flapper_ros import __version__
 from piezo_flapper_ros.core import thesis
-from piezo_flapper_ros.analyze import analyze_bag
+from piezo_flapper_ros.bag.report import analyze_bag
 from piezo_flapper_ros.bag.reader import (decode_joint_state, encode_joint_state, open_bag,
                                           repair_bag)
 from piezo_flapper_ros.bag.recorder import (BagRecorder, RecorderError, snapshot_parameters,
                                             write_bag)
-from piezo_flapper_ros.graph import Client, Graph, graph_parameters
+from piezo_flapper_ros.runner.graph import Client, Graph, graph_parameters
 from piezo_flapper_ros.nodes.common import stamp_to_ns
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -485,7 +485,7 @@ def test_recorder_killed_mid_run_leaves_a_bag_plain_readers_open(tmp_path, stora
     assert proc.returncode == -signal.SIGKILL
     with pytest.raises(Exception):
         Reader(out).open()      # no metadata.yaml: what plain rosbags refused
-    p = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.analyze', str(out),
+    p = subprocess.run([sys.executable, '-m', 'piezo_flapper_ros.cli.analyze', str(out),
                         '--repair-only'], capture_output=True, text=True, timeout=300,
                        env=dict(os.environ, PYTHONPATH=ROOT), check=False)
     assert p.returncode == 0 and p.stderr == '', p.stderr

@@ -20,7 +20,8 @@ from piezo_flapper_ros.bridge import protocol as P
 from piezo_flapper_ros.bridge.keys import KeyFileError, LinkKey, load_key
 from piezo_flapper_ros.bridge.safety import ESTOP_WINDOW_M, SafetyGate
 from piezo_flapper_ros.bridge.scaling import Scaling
-from piezo_flapper_ros.bridge.target import FaultInjection, TargetConfig, TargetEmulator
+from piezo_flapper_ros.bridge.target import TargetEmulator
+from piezo_flapper_ros.bridge.target_config import FaultInjection, TargetConfig
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.plant import Plant
 
@@ -517,7 +518,7 @@ def test_emulator_goes_safe_when_the_host_goes_silent():
 
 
 def test_emulator_refuses_bad_configuration_in_one_line(capsys, tmp_path):
-    from piezo_flapper_ros.bridge.target import main
+    from piezo_flapper_ros.cli.target_emulator import main
     key = _key_path(tmp_path)
     for argv, why in ((['--drop', '0.7', '--reorder', '0.6'], 'must not exceed 1'),
                       ([], 'no key file given'),

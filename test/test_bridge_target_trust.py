@@ -17,7 +17,7 @@ import yaml
 
 from piezo_flapper_ros.bridge import protocol as P
 from piezo_flapper_ros.bridge.keys import load_key
-from piezo_flapper_ros.graph import Client
+from piezo_flapper_ros.runner.graph import Client
 
 from bridge_rig import Bridge, bridge_params, Diagnostics, key_file_for, process_env, RATE
 

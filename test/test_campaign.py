@@ -9,7 +9,8 @@ import os
 
 import pytest
 
-from piezo_flapper_ros import campaign, experiment, scenario as scn
+from piezo_flapper_ros.cli import campaign as campaign_cli, experiment as experiment_cli
+from piezo_flapper_ros.runner import campaign, experiment, scenario as scn
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENARIOS = os.path.join(ROOT, 'config', 'scenarios')
@@ -34,7 +35,7 @@ def campaigns(tmp_path_factory):
             d = tmp_path_factory.mktemp('processes' if processes else 'composed')
             args = ['--out', str(d), '--only', *SUBSET] + (['--processes'] if processes
                                                            else [])
-            out[processes] = (campaign.main(args), d)
+            out[processes] = (campaign_cli.main(args), d)
         return out[processes]
     return get
 
@@ -65,7 +66,8 @@ def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns, 
                          'section44_step_thesis', 'section44_step_tuned',
                          'table16_10hz_pi_comp_thesis', 'table16_10hz_pi_comp_tuned'], names
         # The exit status is the checks' verdict.
-        assert code == (experiment.EXIT_OK if s['passed'] else experiment.EXIT_CHECK_FAILED)
+        assert code == (experiment_cli.EXIT_OK if s['passed']
+                        else experiment_cli.EXIT_CHECK_FAILED)
         runs = {r['scenario']: r for r in s['runs']}
         assert runs['identification_bare_apa_1hz']['passed']
         assert runs['identification_assembly_1hz']['passed']
@@ -155,9 +157,9 @@ def test_every_scenario_file_is_valid_and_says_what_it_reproduces():
 def test_bad_scenario_files_fail_before_anything_starts(tmp_path, capsys, text, expected):
     path = tmp_path / 'bad.yaml'
     path.write_text(text)
-    code = experiment.main([str(path), '--out', str(tmp_path / 'out')])
+    code = experiment_cli.main([str(path), '--out', str(tmp_path / 'out')])
     err = capsys.readouterr().err.strip()
-    assert code == experiment.EXIT_BAD_INPUT
+    assert code == experiment_cli.EXIT_BAD_INPUT
     assert len(err.splitlines()) == 1 and 'bad.yaml' in err and expected in err, err
     assert not (tmp_path / 'out').exists()
 

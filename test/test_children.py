@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from piezo_flapper_ros.children import _PRELUDE, die_with_parent
+from piezo_flapper_ros.runner.children import _PRELUDE, die_with_parent
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -16,7 +16,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # waits for a line on stdin, then exits without cleaning anything up.
 _MIDDLE = '''
 import os, subprocess, sys, time
-from piezo_flapper_ros.children import die_with_parent
+from piezo_flapper_ros.runner.children import die_with_parent
 p = subprocess.Popen(die_with_parent(['sleep', '60'], setpriv=sys.argv[1]))
 deadline = time.monotonic() + 20.0
 while time.monotonic() < deadline:

@@ -9,7 +9,7 @@ import math
 
 import pytest
 
-from piezo_flapper_ros import design_check
+from piezo_flapper_ros.cli import design_check
 from piezo_flapper_ros.core import design, thesis
 from piezo_flapper_ros.core.design import DesignParameters, ParameterError
 

@@ -13,7 +13,7 @@ import re
 from rcl_interfaces.msg import ParameterType
 from rclpy.parameter import get_parameter_value
 
-from piezo_flapper_ros.scenario import _node_specs
+from piezo_flapper_ros.runner.scenario import _node_specs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOCS = [os.path.join(ROOT, 'README.md')] + sorted(glob.glob(os.path.join(ROOT, 'docs', '*.md')))

@@ -14,12 +14,12 @@ import time
 
 import pytest
 
-from piezo_flapper_ros import experiment
-from piezo_flapper_ros import scenario as scn
+from piezo_flapper_ros.runner import experiment
+from piezo_flapper_ros.runner import scenario as scn
 from piezo_flapper_ros.bag.reader import decode_joint_state, open_bag
 from piezo_flapper_ros.core import thesis
-from piezo_flapper_ros.graph import (Client, Collector, Graph, graph_parameters, NODES,
-                                     NodeDied, SAFE_VOLTAGE_TOL_V)
+from piezo_flapper_ros.runner.graph import (Client, Collector, Graph, graph_parameters, NODES,
+                                            NodeDied, SAFE_VOLTAGE_TOL_V)
 from records import BySender
 
 RATE = 10000.0                  # Hz: the rate the default PI gains are tuned for

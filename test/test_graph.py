@@ -15,7 +15,7 @@ from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import analyze_cycles, inner_mean
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
 from piezo_flapper_ros.nodes.common import joint_state
 
 RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)
@@ -468,7 +468,7 @@ def test_plant_and_nodes_name_a_shared_clock():
     import rclpy
     from rclpy.context import Context
 
-    from piezo_flapper_ros.graph import clock_remap
+    from piezo_flapper_ros.runner.graph import clock_remap
     from piezo_flapper_ros.nodes.common import shared_clock
     from piezo_flapper_ros.nodes.plant_simulator import PlantSimulator
 

@@ -25,7 +25,7 @@ from piezo_flapper_ros.core.metrics import analyze_cycles
 from piezo_flapper_ros.core.pi import PIGains
 from piezo_flapper_ros.core.plant import Plant, PlantParams
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes.common import stamp_to_ns
 from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
 

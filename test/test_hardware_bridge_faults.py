@@ -21,7 +21,7 @@ import yaml
 from piezo_flapper_ros.bridge import protocol as P
 from piezo_flapper_ros.bridge.keys import load_key
 from piezo_flapper_ros.bridge.safety import ESTOP_WINDOW_M, START_GRACE_S
-from piezo_flapper_ros.graph import Client
+from piezo_flapper_ros.runner.graph import Client
 from piezo_flapper_ros.nodes.common import stamp_to_ns
 
 from bridge_rig import (Bridge, bridge_params, Diagnostics, DT, DT_NS, free_port, key_file_for,

@@ -17,7 +17,8 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 
-from piezo_flapper_ros import identify
+from piezo_flapper_ros.cli import identify as identify_cli
+from piezo_flapper_ros.runner import identify
 from piezo_flapper_ros.core import identification as ident
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.bouc_wen import BoucWenParams, h_step, NAMED_SETS
@@ -139,9 +140,9 @@ def test_ols_is_exact_on_the_model_and_finds_the_sensor_zero():
 def test_table12_bag_gives_the_parameters_back(bags, tmp_path):
     out = tmp_path / 'params.yaml'
     rep = tmp_path / 'report.json'
-    rc = identify.main([bags['sine_1hz'], '--validate', bags['triangle_0p5hz'],
-                        '--out', str(out), '--report', str(rep)])
-    assert rc == identify.EXIT_OK
+    rc = identify_cli.main([bags['sine_1hz'], '--validate', bags['triangle_0p5hz'],
+                            '--out', str(out), '--report', str(rep)])
+    assert rc == identify_cli.EXIT_OK
     import json
     report = json.loads(rep.read_text())
     fit = report['fit']
@@ -236,8 +237,8 @@ def test_a_held_out_run_of_another_set_fails_validation(table15_runs):
 
 def test_per_frequency_cli_writes_one_file_per_run(bags, tmp_path):
     out = tmp_path / 'p.yaml'
-    rc = identify.main([bags[SET_B], bags['sine_1hz'], '--per-frequency', '--out', str(out)])
-    assert rc == identify.EXIT_OK
+    rc = identify_cli.main([bags[SET_B], bags['sine_1hz'], '--per-frequency', '--out', str(out)])
+    assert rc == identify_cli.EXIT_OK
     files = sorted(p.name for p in tmp_path.glob('p_*.yaml'))
     assert files == ['p_0_' + SET_B + '.yaml', 'p_1_sine_1hz.yaml']
     a = identify.read_parameter_file(tmp_path / files[0])['plant_simulator']
@@ -306,7 +307,7 @@ def test_a_model_the_compensator_cannot_invert_gets_no_compensator_section(tmp_p
     assert NAMED_SETS[name].min_slope < 0.0
     bag = write_bag(tmp_path / 'bag', open_loop('sine', 1.0, 2, 10, NAMED_SETS[name]))
     out = tmp_path / 'p.yaml'
-    assert identify.main([bag, '--out', str(out)]) == identify.EXIT_CHECK_FAILED
+    assert identify_cli.main([bag, '--out', str(out)]) == identify_cli.EXIT_CHECK_FAILED
     assert 'NOT invertible' in capsys.readouterr().out
     nodes = identify.read_parameter_file(out)
     assert set(nodes) == {'plant_simulator'}
@@ -314,8 +315,8 @@ def test_a_model_the_compensator_cannot_invert_gets_no_compensator_section(tmp_p
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
-    rc = identify.main([str(tmp_path / 'missing'), '--out', str(tmp_path / 'p.yaml')])
-    assert rc == identify.EXIT_BAD_INPUT
+    rc = identify_cli.main([str(tmp_path / 'missing'), '--out', str(tmp_path / 'p.yaml')])
+    assert rc == identify_cli.EXIT_BAD_INPUT
     err = capsys.readouterr().err.strip()
     assert err.startswith('identify:') and '\n' not in err
     assert not (tmp_path / 'p.yaml').exists()
@@ -346,9 +347,9 @@ def test_mode_damping_and_gain_from_a_chirp_and_a_step(tmp_path):
         lin = ident.fit_dynamics(run)
         assert G * P12.min_slope < lin.gain < G * P12.d, ref.kind
     out = tmp_path / 'p.yaml'
-    rc = identify.main([bag_of_table12(tmp_path), '--dynamics', str(tmp_path / 'chirp'),
-                        '--out', str(out)])
-    assert rc == identify.EXIT_OK
+    rc = identify_cli.main([bag_of_table12(tmp_path), '--dynamics', str(tmp_path / 'chirp'),
+                            '--out', str(out)])
+    assert rc == identify_cli.EXIT_OK
     plant = identify.read_parameter_file(out)['plant_simulator']
     assert plant['mode_hz'] == pytest.approx(thesis.ASSEMBLY_MODE_HZ, rel=0.015)
     assert plant['damping_ratio'] == pytest.approx(p.damping_ratio, rel=0.05)
@@ -363,7 +364,7 @@ def bag_of_table12(tmp_path):
 def _graph_bag(node_params, rate_hz, duration_s, bag_path, run_info):
     """Run the composed graph in lockstep and record it with the package's recorder."""
     from piezo_flapper_ros.bag.recorder import BagRecorder, snapshot_parameters
-    from piezo_flapper_ros.graph import Client, Collector, Graph, run_lockstep
+    from piezo_flapper_ros.runner.graph import Client, Collector, Graph, run_lockstep
     client = Client()
     graph = Graph(node_params)
     recorder = None
@@ -389,7 +390,7 @@ def _graph_bag(node_params, rate_hz, duration_s, bag_path, run_info):
 def test_identification_from_a_recorded_graph_run(tmp_path):
     # The Table 15 1 Hz scenario (0-150 V sine, open loop, 3 cycles, 1 kHz) run by the
     # nodes and recorded: the recorder's run_info tells identify the reference and rates.
-    from piezo_flapper_ros import experiment, scenario
+    from piezo_flapper_ros.runner import experiment, scenario
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     sc = scenario.load(os.path.join(root, 'config', 'scenarios',
                                     'table15_open_loop_sine_1hz.yaml'))
@@ -409,12 +410,12 @@ def test_identification_from_a_recorded_graph_run(tmp_path):
 
 
 def test_parameter_file_loads_at_start_and_live(bags, tmp_path):
-    from piezo_flapper_ros.graph import Client
+    from piezo_flapper_ros.runner.graph import Client
     out = tmp_path / 'params.yaml'
     anywhere = tmp_path / 'params_any.yaml'
-    assert identify.main([bags[SET_B], '--out', str(out)]) == identify.EXIT_OK
-    assert identify.main([bags[SET_B], '--out', str(anywhere), '--target', '/**']) == \
-        identify.EXIT_OK
+    assert identify_cli.main([bags[SET_B], '--out', str(out)]) == identify_cli.EXIT_OK
+    assert identify_cli.main([bags[SET_B], '--out', str(anywhere), '--target', '/**']) == \
+        identify_cli.EXIT_OK
     assert identify.read_parameter_file(anywhere) == identify.read_parameter_file(out)
     nodes = identify.read_parameter_file(out)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

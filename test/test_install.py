@@ -88,7 +88,7 @@ def test_ros2_run_starts_node_and_param_reads_back(prefix, exe):
 
 def _reads_back_and_stops(proc, name, param, value, probe):
     """The node answers `param` over its parameter service, then ends cleanly on Ctrl-C."""
-    from piezo_flapper_ros.graph import Client
+    from piezo_flapper_ros.runner.graph import Client
     client = Client(probe)
     try:
         got = client.get_parameters(f'/{name}', [param], timeout=30.0)
@@ -130,8 +130,8 @@ def test_campaign_finds_installed_scenarios_without_ament_prefix_path(prefix, tm
 
 
 def test_experiment_resolves_an_installed_scenario_name(prefix, tmp_path):
-    from piezo_flapper_ros import experiment
-    code = ('import sys; from piezo_flapper_ros import experiment as e; '
+    from piezo_flapper_ros.cli import experiment
+    code = ('import sys; from piezo_flapper_ros.cli import experiment as e; '
             'print(e.scenario_file(sys.argv[1]))')
     r = subprocess.run([sys.executable, '-c', code, 'section44_step'], cwd=tmp_path,
                        env=_bare_env(prefix), capture_output=True, text=True, timeout=60)
@@ -147,7 +147,7 @@ def test_experiment_resolves_an_installed_scenario_name(prefix, tmp_path):
 
 def test_graph_finds_installed_fastdds_profile(prefix, tmp_path):
     # Without it node processes started by Graph lose the 0.1 s heartbeat (README).
-    code = 'from piezo_flapper_ros.graph import fastdds_profile; print(fastdds_profile())'
+    code = 'from piezo_flapper_ros.runner.graph import fastdds_profile; print(fastdds_profile())'
     r = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=_bare_env(prefix),
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -2,7 +2,8 @@
 
 No import circle in the package, lazy imports inside functions included (the one there
 was, nodes/common.py <-> nodes/params_file.py, went through two of them); and the layers
-meant to run without ROS (core/, bridge/, the parameter-file checker) import no rclpy.
+meant to run without ROS (core/, bridge/, the parameter-file checker) import no rclpy;
+at most three loose modules at the package's top level, and argparse only in cli/.
 """
 
 import ast
@@ -105,3 +106,56 @@ def test_rclpy_free_layers_import_without_rclpy():
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == '[]', r.stdout
     assert f'{PKG}.bridge.safety' in names and f'{PKG}.core.hysteresis' in names
+
+
+def loose_modules():
+    """Return the package's top-level modules other than __init__.py."""
+    return sorted(f for f in os.listdir(os.path.join(ROOT, PKG))
+                  if f.endswith('.py') and f != '__init__.py')
+
+
+def test_at_most_three_loose_modules_at_the_top_level():
+    # Issue 19: the rest lives in folders that say what they are (runner/, cli/, ...).
+    loose = loose_modules()
+    assert len(loose) <= 3, loose
+    assert 'inputs.py' in loose    # the check must see real files
+
+
+def test_only_cli_imports_argparse():
+    # The tools' command lines are cli/'s job; the library under them takes arguments.
+    uses_argparse = {}
+    for name, path in _modules().items():
+        with open(path) as f:
+            tree = ast.parse(f.read())
+        uses_argparse[name] = any(
+            (isinstance(n, ast.Import) and any(a.name == 'argparse' for a in n.names))
+            or (isinstance(n, ast.ImportFrom) and n.module == 'argparse')
+            for n in ast.walk(tree))
+    users = sorted(n for n, uses in uses_argparse.items() if uses)
+    assert users and all(n.startswith(f'{PKG}.cli.') for n in users), users
+    assert f'{PKG}.cli.campaign' in users
+
+
+def test_one_executable_table_for_setup_and_the_graph():
+    # setup.py's console scripts, the graph's node classes and the scenarios' node specs
+    # all come from executables.py; every entry must name a module with a main().
+    import importlib
+    from piezo_flapper_ros import executables
+    from piezo_flapper_ros.runner import graph, scenario
+    assert graph.NODES == tuple(executables.GRAPH_NODES)
+    assert set(scenario._node_specs()) == set(executables.GRAPH_NODES)
+    for name, module in executables.EXECUTABLES.items():
+        assert callable(importlib.import_module(module).main), name
+    for name in executables.GRAPH_NODES:
+        assert executables.node_class(name).__module__ == executables.EXECUTABLES[name]
+    with open(os.path.join(ROOT, 'setup.py')) as f:
+        assert "_table['console_scripts']()" in f.read()
+
+
+def test_ros_arguments_are_stripped_as_rcl_reads_them():
+    # Each --ros-args section ends at '--' or the end; a '--' outside one is the tool's.
+    from piezo_flapper_ros.executables import strip_ros_args
+    argv = ['a', '--ros-args', '-r', 'x:=y', '--', 'b', '--ros-args', '-p', 'k:=1', '--', 'c']
+    assert strip_ros_args(argv) == ['a', 'b', 'c']
+    assert strip_ros_args(['a', '--', 'b']) == ['a', '--', 'b']
+    assert strip_ros_args(['a', '--ros-args', '--log-level', 'debug']) == ['a']

@@ -9,10 +9,10 @@ d > 7.46e-7 m/V and is refused with the old d = 6.02e-7 m/V.
 import pytest
 import yaml
 
-from piezo_flapper_ros import load_params
+from piezo_flapper_ros.cli import load_params
 from piezo_flapper_ros.core import thesis
-from piezo_flapper_ros.graph import Client, Graph, graph_parameters
-from piezo_flapper_ros.identify import node_key
+from piezo_flapper_ros.runner.graph import Client, Graph, graph_parameters
+from piezo_flapper_ros.runner.identify import node_key
 
 BW = thesis.BW_TABLE12
 NODE = '/bouc_wen_compensator'

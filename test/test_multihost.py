@@ -52,7 +52,7 @@ pytestmark = pytest.mark.skipif(bool(_WHY), reason=f'no network namespaces here:
 
 
 def _params(cycles, plant=None):
-    from piezo_flapper_ros.graph import graph_parameters
+    from piezo_flapper_ros.runner.graph import graph_parameters
     node_params = {
         'reference_generator': {'kind': 'sine', 'amplitude': STROKE / 2, 'offset': STROKE / 2,
                                 'frequency_hz': F, 'cycles': cycles},
@@ -392,7 +392,7 @@ def _runner(spec_path):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
     from piezo_flapper_ros.bag.recorder import BagRecorder
-    from piezo_flapper_ros.graph import Client, Collector, Graph
+    from piezo_flapper_ros.runner.graph import Client, Collector, Graph
 
     with open(spec_path) as f:
         spec = json.load(f)

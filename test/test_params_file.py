@@ -15,7 +15,7 @@ import rclpy
 from rclpy.context import Context
 
 from piezo_flapper_ros.core import thesis
-from piezo_flapper_ros.graph import Client
+from piezo_flapper_ros.runner.graph import Client
 from piezo_flapper_ros.nodes import params_file as pf
 from piezo_flapper_ros.nodes.common import Param
 

@@ -26,7 +26,7 @@ from sensor_msgs.msg import JointState
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.metrics import analyze_cycles
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
 from piezo_flapper_ros.nodes.common import (entry, joint_state, lockstep_publisher,
                                             lockstep_subscription, RUN_TIME, stamp_to_ns)
 from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS

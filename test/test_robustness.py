@@ -16,7 +16,7 @@ from sensor_msgs.msg import JointState
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
 from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
                                             lockstep_subscription)
 from piezo_flapper_ros.nodes.plant_simulator import MEASUREMENT_NAMES
@@ -162,7 +162,7 @@ def test_malformed_messages_mid_run_change_nothing():
 
 
 def _node_specs():
-    from piezo_flapper_ros.scenario import _node_specs
+    from piezo_flapper_ros.runner.scenario import _node_specs
     return _node_specs()
 
 

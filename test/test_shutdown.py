@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from piezo_flapper_ros.graph import Client
+from piezo_flapper_ros.runner.graph import Client
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXIT_BOUND_S = 10.0   # generous for a loaded 2-core host; measured 0.25-0.5 s idle

@@ -259,7 +259,7 @@ def _assembly_identified():
 
 
 def _tuned_10hz(mode, compensator):
-    from piezo_flapper_ros import scenario
+    from piezo_flapper_ros.runner import scenario
     gains = PIGains(**scenario.TUNED_GAINS['assembly'][RATE])
     ref = signals.Sine(amplitude=thesis.CLOSED_LOOP_STROKE_M / 2,
                        offset=thesis.CLOSED_LOOP_STROKE_M / 2, frequency_hz=10.0,

@@ -13,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from piezo_flapper_ros import identify, tune
+from piezo_flapper_ros.cli import tune as tune_cli
+from piezo_flapper_ros.runner import identify
 from piezo_flapper_ros.core import identification as ident
 from piezo_flapper_ros.core import thesis, tuning
 from piezo_flapper_ros.core.loop import simulate
@@ -151,7 +152,7 @@ def test_spec_cannot_be_met_at_500hz_and_the_report_says_by_how_much():
 def test_tune_cli_writes_live_settable_gains(tmp_path, capsys):
     out = tmp_path / 'gains.yaml'
     rep = tmp_path / 'tune.json'
-    assert tune.main(['--out', str(out), '--report', str(rep)]) == tune.EXIT_OK
+    assert tune_cli.main(['--out', str(out), '--report', str(rep)]) == tune_cli.EXIT_OK
     text = capsys.readouterr().out
     assert 'limiting requirement' in text and 'PM' in text and 'GM' in text
     values = identify.read_parameter_file(out)['pi_controller']
@@ -165,12 +166,12 @@ def test_tune_cli_writes_live_settable_gains(tmp_path, capsys):
     report = json.loads(rep.read_text())
     assert report['feasible'] and report['kp'] == values['kp']
     # Infeasible rate: exit 1, the best gains still written, the shortfall printed.
-    assert tune.main(['--out', str(tmp_path / 'slow.yaml'), '--rate', '500']) == \
-        tune.EXIT_INFEASIBLE
+    assert tune_cli.main(['--out', str(tmp_path / 'slow.yaml'), '--rate', '500']) == \
+        tune_cli.EXIT_INFEASIBLE
     assert 'NOT MET' in capsys.readouterr().out
     assert (tmp_path / 'slow.yaml').exists()
-    assert tune.main(['--out', str(out), '--model', str(tmp_path / 'none.yaml')]) == \
-        tune.EXIT_BAD_INPUT
+    assert tune_cli.main(['--out', str(out), '--model', str(tmp_path / 'none.yaml')]) == \
+        tune_cli.EXIT_BAD_INPUT
 
 
 # ------------------------------------------------- identified model → live graph
@@ -189,12 +190,13 @@ def _model_file(tmp_path):
 
 def test_tuned_gains_set_live_make_the_recorded_step_meet_table7(tmp_path):
     from piezo_flapper_ros.bag.recorder import BagRecorder
-    from piezo_flapper_ros.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+    from piezo_flapper_ros.runner.graph import (Client, Collector, Graph, graph_parameters,
+                                                run_lockstep)
     model = _model_file(tmp_path)
     gains_file = tmp_path / 'gains.yaml'
     rep = tmp_path / 'tune.json'
-    assert tune.main(['--model', str(model), '--out', str(gains_file), '--report',
-                      str(rep)]) == tune.EXIT_OK
+    assert tune_cli.main(['--model', str(model), '--out', str(gains_file), '--report',
+                          str(rep)]) == tune_cli.EXIT_OK
     predicted = json.loads(rep.read_text())['step']['sampled']
     gains = identify.read_parameter_file(gains_file)['pi_controller']
     nodes = identify.read_parameter_file(model)
@@ -257,7 +259,7 @@ def test_campaign_tuned_profile_is_tune_on_the_identified_model(model):
     # identification_assembly_1hz: the mounted assembly, the laser at the nozzle, the
     # design stroke gain; the graph reproduces these core runs to the bit) on the design
     # assembly (tune.load_model's neutral assembly terms). Re-run at 10 kHz.
-    from piezo_flapper_ros import scenario as scn
+    from piezo_flapper_ros.runner import scenario as scn
     bare = model == 'bare_apa'
     plant = replace(PlantParams(), flapper_mounted=not bare)
     ref = make_reference('triangle', amplitude=75.0, offset=75.0, frequency_hz=1.0,

@@ -41,7 +41,7 @@ from ..core import thesis
 from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V
 from ..core.metrics import (bandwidth_3db_hz, CycleAnalyzer, frequency_response, inner_mean,
                             phase_crossing_hz, phase_deg, resonance_hz, spec_check, step_info)
-from ..run_time import RUN_TIME, run_origin_ns
+from ..runner.run_time import RUN_TIME, run_origin_ns
 from .pairing import Decimator, SamplePairer
 from .reader import BagError, decode_joint_state, joint_state_entry, joint_state_stamp_ns
 from .recorder import jsonable

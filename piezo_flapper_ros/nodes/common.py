@@ -19,7 +19,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from sensor_msgs.msg import JointState
 
 from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V  # noqa: F401 - the nodes' guards
-from ..run_time import RUN_TIME, run_origin_ns as _run_origin_ns
+from ..runner.run_time import RUN_TIME, run_origin_ns as _run_origin_ns
 
 # control_rate_hz = 0 resolves to these, in every node alike (docs/performance.md, real
 # time). Here, not in plant_simulator: the other nodes need them without the plant model's

@@ -6,7 +6,7 @@
 With no arguments, or with --ros-args, it is a node: the plant model's parameters are
 plant_simulator's (same names, set live), the injected fault rates can be set live too,
 and the real-time loop runs on its own thread, off the executor. With plain arguments it
-is bridge.target's command line and never imports rclpy.
+is cli/target_emulator.py's command line and never imports rclpy.
 """
 
 import sys
@@ -14,6 +14,7 @@ import threading
 
 from .common import Param
 from ..core import thesis
+from ..executables import has_ros_args
 
 RUN_SPECS = [
     Param('key_file', '', 'Path of the file holding the key shared with the bridge (mode '
@@ -113,8 +114,8 @@ def _node_class():
 
 def main(args=None):
     argv = sys.argv[1:] if args is None else list(args)
-    if argv and '--ros-args' not in argv:
-        from ..bridge.target import main as plain_main
+    if argv and not has_ros_args(argv):
+        from ..cli.target_emulator import main as plain_main
         sys.exit(plain_main(argv))
     from .common import run_node
     run_node(_node_class(), args)

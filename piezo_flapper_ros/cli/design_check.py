@@ -15,7 +15,8 @@ import sys
 
 import yaml
 
-from piezo_flapper_ros.core import design
+from ..core import design
+from ..executables import strip_ros_args
 
 
 class _Loader(yaml.SafeLoader):
@@ -32,22 +33,9 @@ _Loader.add_implicit_resolver(
     list('-+.0123456789'))
 
 
-def strip_ros_args(argv):
-    """Drop every '--ros-args ... [--]' section, the way rcl reads a command line."""
-    out, in_ros = [], False
-    for arg in argv:
-        if arg == '--ros-args':
-            in_ros = True
-        elif in_ros and arg == '--':
-            in_ros = False
-        elif not in_ros:
-            out.append(arg)
-    return out
-
-
 def load_parameters(path):
     """Read a design from a YAML file; raises design.ParameterError with a one-line reason."""
-    from .inputs import InputError, load_yaml
+    from ..inputs import InputError, load_yaml
     try:
         data = load_yaml(path, 'design file', loader=_Loader)
     except InputError as e:

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field, replace
 import os
 
 
-from .core.bouc_wen import NAMED_SETS
+from ..core.bouc_wen import NAMED_SETS
 
 NODE_NAMES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator',
               'pi_controller', 'hysteresis_analyzer')
@@ -142,15 +142,8 @@ def _type_ok(value, kind):
 
 
 def _node_specs():
-    from .nodes import (bouc_wen_compensator, hysteresis_analyzer, pi_controller,
-                        plant_simulator, reference_generator)
-    return {
-        'plant_simulator': plant_simulator.MODEL_SPECS + plant_simulator.RUN_SPECS,
-        'reference_generator': reference_generator.SPECS,
-        'bouc_wen_compensator': bouc_wen_compensator.SPECS,
-        'pi_controller': pi_controller.SPECS,
-        'hysteresis_analyzer': hysteresis_analyzer.SPECS,
-    }
+    from ..executables import GRAPH_NODES, node_specs
+    return {name: node_specs(name) for name in GRAPH_NODES}
 
 
 def _check_node_params(where, node, values, specs):
@@ -186,7 +179,7 @@ def _check_node_params(where, node, values, specs):
 
 def load(path):
     """Read and validate a scenario file; raise ScenarioError with a one-line reason."""
-    from .inputs import check_name, InputError, load_yaml
+    from ..inputs import check_name, InputError, load_yaml
     where = os.path.basename(path)
     try:
         data = load_yaml(path, 'scenario')

@@ -20,6 +20,8 @@ applied, later nodes were not tried), 2 bad input, 3 a node did not answer.
 import argparse
 import sys
 
+from ..executables import strip_ros_args
+
 EXIT_OK, EXIT_REFUSED, EXIT_BAD_INPUT, EXIT_NO_ANSWER = 0, 1, 2, 3
 
 
@@ -29,7 +31,7 @@ def node_sets(path, nodes=()):
     Raises params_file.ParamsFileError (one line) for a file rcl would refuse, a file
     without values, or a wildcard section when no --node is given.
     """
-    from .nodes.params_file import applies, load, ParamsFileError
+    from ..nodes.params_file import applies, load, ParamsFileError
     sections = load(path)
     if not any(sections.values()):
         raise ParamsFileError(f'parameter file {path}: no parameter values')
@@ -55,8 +57,7 @@ def node_sets(path, nodes=()):
 
 
 def main(argv=None):
-    from rclpy.utilities import remove_ros_args
-    argv = remove_ros_args(sys.argv if argv is None else ['load_params'] + list(argv))[1:]
+    argv = strip_ros_args(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog='load_params', description=__doc__.split('\n')[0])
     ap.add_argument('file', help='ROS 2 parameter file (e.g. identify --out params.yaml)')
     ap.add_argument('--node', action='append', default=[],
@@ -64,13 +65,13 @@ def main(argv=None):
     ap.add_argument('--timeout', type=float, default=10.0,
                     help='how long each node has to answer, s')
     args = ap.parse_args(argv)
-    from .nodes.params_file import ParamsFileError
+    from ..nodes.params_file import ParamsFileError
     try:
         sets = node_sets(args.file, args.node)
     except ParamsFileError as e:
         print(f'load_params: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    from .graph import Client
+    from ..runner.graph import Client
     client = Client('load_params')
     done = []
     try:

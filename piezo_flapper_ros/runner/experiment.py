@@ -1,7 +1,4 @@
-"""experiment: run one scenario over the real node graph, record it, analyse the bag.
-
-    ros2 run piezo_flapper_ros experiment config/scenarios/table16_10hz_pi_comp.yaml --out out/
-    experiment <scenario.yaml> --out <dir> [--processes] [--timeout S] [--profile P]
+"""The experiment runner: one scenario over the real node graph, recorded and analysed.
 
 --profile picks the controller profile (thesis or tuned, of those the scenario lists;
 default its first). Run alone, the compensator holds its config's set (Table 12); the
@@ -11,17 +8,12 @@ No launch file: the runner starts the five nodes itself (composed in one process
 process each with --processes), waits for the whole graph, records every topic into
 <out>/<name>/bag, starts the held plant over its parameter service, runs the scenario in
 simulated time, stops everything and analyses the bag into report.json/report.md/plots.
-Exit status: 0 all checks pass, 1 a check failed, 2 bad input, 3 the run failed (it
-stalled: no step for --timeout s, 120 by default), 4 a node process died (the one line
-names it: node, pid, signal; the bag is closed and readable, <out>/<name>/fault.json says
-what was recorded; docs/faults.md).
+The experiment tool (cli/experiment.py) is its command line.
 """
 
-import argparse
 import json
 import math
 import os
-import sys
 import threading
 import time
 
@@ -30,14 +22,13 @@ import numpy as np
 from . import scenario as scn
 from .graph import Client, Collector, Graph, graph_parameters, NodeDied, run_lockstep
 
-EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_RUN_FAILED, EXIT_NODE_DIED = 0, 1, 2, 3, 4
 # After the run (or a death) the recorder may still be taking messages from its queues:
 # it is given this long to catch up with what the runner itself received.
 DRAIN_TIMEOUT_S = 5.0
 
 
 def _reference(params):
-    from .nodes.reference_generator import reference_from, SPECS
+    from ..nodes.reference_generator import reference_from, SPECS
     values = {s.name: s.default for s in SPECS}
     values.update(params.get('reference_generator', {}))
     return reference_from(values)
@@ -165,8 +156,8 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     bag is closed, with `bag` and `recorder` (its counters) filled in and
     <out_dir>/<name>/fault.json written.
     """
-    from .analyze import analyze_bag
-    from .bag.recorder import BagRecorder, snapshot_parameters
+    from ..bag.report import analyze_bag
+    from ..bag.recorder import BagRecorder, snapshot_parameters
 
     profile = profile or sc.profiles[0]
     params, analysis, ref = prepare(sc, profile, compensator)
@@ -261,7 +252,7 @@ def gauge_figures(bag_path):
     mounted flapper the laser sees the play between gauge and nozzle (docs/model.md
     section 9), which no compensator or loop on the gauge can reach (docs/campaign.md).
     """
-    from .analyze import analyze_bag
+    from ..bag.report import analyze_bag
     g = analyze_bag(bag_path, None, {'output_signal': 'strain_gauge'}, plots=False)
     return {new: g.get(old) for old, new in GAUGE_KEYS.items()}
 
@@ -274,8 +265,8 @@ def model_error_percent(bag_path, compensator=None):
     recorded stack voltage from rest, against the laser: max |model - measured| per 80 um
     of full stroke, as Figs. 48-56 quote it.
     """
-    from .core import thesis
-    from .core.bouc_wen import BoucWen, BoucWenParams
+    from ..core import thesis
+    from ..core.bouc_wen import BoucWen, BoucWenParams
     from .identify import load_run
     run = load_run(bag_path)
     values = {k[len('bouc_wen_'):]: float(v) for k, v in (compensator or {}).items()
@@ -338,13 +329,13 @@ def scenario_file(arg):
     """
     if os.path.exists(arg) or os.sep in arg:
         return arg
-    from . import config_path
+    from .. import config_path
     try:
         folder = config_path('scenarios')
     except FileNotFoundError as e:
         raise scn.ScenarioError(str(e)) from None
     name = arg[:-5] if arg.endswith('.yaml') else arg
-    from .inputs import check_name, InputError
+    from ..inputs import check_name, InputError
     try:
         check_name(name, 'scenario name')
     except InputError as e:
@@ -353,40 +344,3 @@ def scenario_file(arg):
     if not os.path.isfile(path):
         raise scn.ScenarioError(f'{arg}: no such file, nor a scenario of that name in {folder}')
     return path
-
-
-def main(argv=None):
-    from rclpy.utilities import remove_ros_args
-    argv = remove_ros_args(sys.argv if argv is None else ['experiment'] + list(argv))[1:]
-    ap = argparse.ArgumentParser(prog='experiment', description=__doc__.split('\n')[0])
-    ap.add_argument('scenario', help='scenario YAML file, or the name of an installed one '
-                    '(config/scenarios/<name>.yaml)')
-    ap.add_argument('--out', required=True, help='output folder; the run goes in <out>/<name>')
-    ap.add_argument('--processes', action='store_true',
-                    help='one process per node instead of all composed in this one')
-    ap.add_argument('--timeout', type=float, default=None,
-                    help='the run fails when no step arrives for this long, s')
-    ap.add_argument('--profile', choices=scn.PROFILES, default=None,
-                    help="controller profile (default: the scenario's first; docs/campaign.md)")
-    args = ap.parse_args(argv)
-    try:
-        sc = scn.load(scenario_file(args.scenario))
-        if args.profile is not None and args.profile not in sc.profiles:
-            raise scn.ScenarioError(f'{os.path.basename(sc.path)}: profile {args.profile!r} '
-                                    f'not in the scenario\'s profiles {sc.profiles}')
-        report = run(sc, args.out, args.processes, args.timeout, profile=args.profile)
-    except scn.ScenarioError as e:
-        print(f'experiment: {e}', file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except NodeDied as e:
-        print(f'experiment: run aborted: {e.line()}', file=sys.stderr)
-        return EXIT_NODE_DIED
-    except (TimeoutError, RuntimeError, ValueError) as e:
-        print(f'experiment: run failed: {e}', file=sys.stderr)
-        return EXIT_RUN_FAILED
-    print(summary_line(report))
-    return EXIT_OK if all(c['passed'] for c in report['checks']) else EXIT_CHECK_FAILED
-
-
-if __name__ == '__main__':
-    sys.exit(main())

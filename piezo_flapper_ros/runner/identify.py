@@ -1,31 +1,17 @@
-"""identify: fit the Bouc-Wen stack and the linear dynamics from recorded bags.
+"""Identification from recorded bags: the Bouc-Wen stack and the linear dynamics.
 
-    ros2 run piezo_flapper_ros identify <bag> [<bag>...] --out params.yaml [options]
-
-Positional bags are open-loop hysteresis runs (sine, triangle, ramp of the piezo voltage);
-bags whose recorded scenario is a chirp or a step, and those given with --dynamics, give
-the mode frequency, damping ratio and static gain. --validate bags are held out: the final
-model is only evaluated on them. params.yaml is a ROS 2 parameter file keyed by node
-(/plant_simulator, /bouc_wen_compensator; --target sets the namespace) for --ros-args
---params-file or `ros2 param load`; a running compensator accepts the whole set live.
---per-frequency also writes one file per run (Table 15) and reports how the parameters
-drift with frequency.
-Exit status: 0 fitted, 1 fitted but a check failed (held-out error, invertibility),
-2 bad input.
+The identify tool (cli/identify.py) is its command line; tune reads and writes the same
+parameter files.
 """
 
-import argparse
-import json
 import math
 from pathlib import Path
-import sys
 
 import numpy as np
 
-from .core import identification as ident
-from .core.plant import PlantParams
+from ..core import identification as ident
+from ..core.plant import PlantParams
 
-EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 SENSORS = ('laser', 'strain_gauge')
 DYNAMIC_KINDS = ('chirp', 'step')
 # The model must reproduce a held-out run to this fraction of its full stroke (issue 7).
@@ -62,7 +48,7 @@ def _topic(bag, name, namespace):
 
 def _joint_states(bag, topic):
     """{stamp ns: (names, position, effort)} of a JointState topic, first copy per stamp."""
-    from .bag.reader import decode_joint_state
+    from ..bag.reader import decode_joint_state
     out = {}
     for _, msgtype, _, raw in bag.messages([topic]):
         m = decode_joint_state(raw)
@@ -97,7 +83,7 @@ def load_run(path, sensor='laser', sensor_rate_hz=None, namespace='', label=None
     took a new value (default: the recorded plant_simulator `<sensor>_rate_hz`, 0 = every
     sample).
     """
-    from .bag.reader import BagError, joint_state_entry, open_bag
+    from ..bag.reader import BagError, joint_state_entry, open_bag
     if sensor not in SENSORS:
         raise IdentifyError(f'sensor must be one of {", ".join(SENSORS)}')
     try:
@@ -183,7 +169,7 @@ def write_parameter_file(path, data, comment=''):
 
 def read_parameter_file(path):
     """Return {node name: {parameter: value}} of a parameter file (namespaces dropped)."""
-    from .inputs import InputError, load_yaml
+    from ..inputs import InputError, load_yaml
     try:
         data = load_yaml(path, 'parameter file')
     except InputError as e:
@@ -257,11 +243,11 @@ def report_lines(report):
     return lines
 
 
-def _json_safe(value):
+def json_safe(value):
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, (np.floating, np.integer, np.bool_)):
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
@@ -301,7 +287,7 @@ def identify(hysteresis_runs, dynamics_runs=(), validation_runs=(), stroke_gain=
     return report, fit, dyn, per
 
 
-def _comment(fit, dyn, sources):
+def parameter_comment(fit, dyn, sources):
     f = fit
     lines = ['Identified by piezo_flapper_ros identify from: ' + ', '.join(sources),
              f'Bouc-Wen residual rms {f.rms_percent:.3g} %, max {f.max_percent:.3g} % of '
@@ -316,80 +302,6 @@ def _comment(fit, dyn, sources):
     return '\n'.join(lines)
 
 
-def _per_frequency_path(out, run, index):
+def per_frequency_path(out, run, index):
     tag = ''.join(ch if ch.isalnum() or ch in '._-' else '_' for ch in run.label)
     return out.with_name(f'{out.stem}_{index}_{tag}{out.suffix or ".yaml"}')
-
-
-def main(argv=None):
-    from rclpy.utilities import remove_ros_args
-    argv = remove_ros_args(sys.argv if argv is None else ['identify'] + list(argv))[1:]
-    ap = argparse.ArgumentParser(prog='identify', description=__doc__.split('\n')[0])
-    ap.add_argument('bags', nargs='+', help='open-loop hysteresis runs (bag directories)')
-    ap.add_argument('--out', required=True, help='parameter file to write (params.yaml)')
-    ap.add_argument('--dynamics', action='append', default=[],
-                    help='a chirp or step run for the mode (repeatable; the first is used)')
-    ap.add_argument('--validate', action='append', default=[],
-                    help='a held-out run the final model is checked on (repeatable)')
-    ap.add_argument('--per-frequency', action='store_true',
-                    help='also fit each run alone and report the drift with frequency')
-    ap.add_argument('--fit-n', action='store_true', help='fit the exponent n too (else 1)')
-    ap.add_argument('--stroke-gain', type=float, default=None,
-                    help='nozzle metres per metre of free stroke (default: the design '
-                         f'value coupling x lever = {PlantParams().stroke_gain:.4g})')
-    ap.add_argument('--sensor', choices=SENSORS, default='laser',
-                    help='displacement of the hysteresis runs (default laser)')
-    ap.add_argument('--dynamics-sensor', choices=SENSORS, default='strain_gauge',
-                    help='displacement of the dynamics runs (default strain_gauge, read '
-                         'every control step)')
-    ap.add_argument('--sensor-rate', type=float, default=None,
-                    help='sample rate of the hysteresis runs\' sensor, Hz (default: from the '
-                         'bag, else every sample)')
-    ap.add_argument('--namespace', default='', help='namespace of the actuator in the bags')
-    ap.add_argument('--target', default=None,
-                    help='namespace of the nodes the file is for (default: --namespace; '
-                         '"/**" for any, read by --params-file but not by ros2 param load)')
-    ap.add_argument('--report', default=None, help='also write the report as JSON here')
-    from .inputs import check_namespace
-    args = ap.parse_args(argv)
-    try:
-        check_namespace(args.namespace, '--namespace')
-        check_namespace(args.target, '--target')
-        hyst, dyn_runs = [], []
-        for path in args.bags:
-            run = load_run(path, args.sensor, args.sensor_rate, args.namespace)
-            if run.kind in DYNAMIC_KINDS:
-                dyn_runs.append(load_run(path, args.dynamics_sensor, None, args.namespace))
-            else:
-                hyst.append(run)
-        dyn_runs += [load_run(p, args.dynamics_sensor, None, args.namespace)
-                     for p in args.dynamics]
-        held = [load_run(p, args.sensor, args.sensor_rate, args.namespace)
-                for p in args.validate]
-        report, fit, dyn, per = identify(hyst, dyn_runs, held, args.stroke_gain,
-                                         args.fit_n, args.per_frequency)
-    except (IdentifyError, ValueError) as e:
-        print(f'identify: {e}', file=sys.stderr)
-        return EXIT_BAD_INPUT
-    out = Path(args.out)
-    sources = [Path(p).name for p in args.bags + args.dynamics]
-    target = args.namespace if args.target is None else args.target
-    write_parameter_file(out, parameter_data(fit, dyn, namespace=target),
-                         _comment(fit, dyn, sources))
-    report['parameter_files'] = [str(out)]
-    for i, (run, f) in enumerate(per):
-        path = _per_frequency_path(out, run, i)
-        write_parameter_file(path, parameter_data(f, dyn, namespace=target),
-                             _comment(f, dyn, [run.label]))
-        report['parameter_files'].append(str(path))
-    for line in report_lines(report):
-        print(line)
-    print('wrote ' + ', '.join(report['parameter_files']))
-    if args.report:
-        Path(args.report).write_text(json.dumps(_json_safe(report), indent=2, sort_keys=True))
-    ok = fit.invertibility_margin > 0.0 and all(q['passed'] for q in report['validation'])
-    return EXIT_OK if ok else EXIT_CHECK_FAILED
-
-
-if __name__ == '__main__':
-    sys.exit(main())

@@ -22,33 +22,14 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 import yaml
 
-from . import config_path
+from .. import config_path
+from ..executables import GRAPH_NODES, node_class
+from ..nodes.common import make_executor
 from .children import die_with_parent
-from .nodes.common import make_executor
 
 # A service request unanswered this long is sent again on a new client entity (Client._call).
 RESEND_AFTER_S = 5.0
-NODES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator', 'pi_controller',
-         'hysteresis_analyzer')
-
-
-def _node_class(name):
-    if name == 'plant_simulator':
-        from .nodes.plant_simulator import PlantSimulator
-        return PlantSimulator
-    if name == 'reference_generator':
-        from .nodes.reference_generator import ReferenceGenerator
-        return ReferenceGenerator
-    if name == 'bouc_wen_compensator':
-        from .nodes.bouc_wen_compensator import BoucWenCompensator
-        return BoucWenCompensator
-    if name == 'pi_controller':
-        from .nodes.pi_controller import PIControllerNode
-        return PIControllerNode
-    if name == 'hysteresis_analyzer':
-        from .nodes.hysteresis_analyzer import HysteresisAnalyzer
-        return HysteresisAnalyzer
-    raise ValueError(f'unknown node {name!r}')
+NODES = tuple(GRAPH_NODES)
 
 
 def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1,
@@ -85,7 +66,7 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1,
         out['reference_generator'].setdefault('min_subscribers', 3 + reference_listeners)
     # The bound on stamps ahead of the plant (docs/faults.md) must clear the reference
     # lookahead and the plant's /clock period: at a slow rate 2 steps exceed its 10 ms.
-    from .nodes.common import STAMP_LEAD_S
+    from ..nodes.common import STAMP_LEAD_S
     ahead = (int(out['reference_generator'].get('lookahead_steps', 2)) + 2) / float(rate_hz)
     ahead += float(out['plant_simulator'].get('clock_period_s', 1e-3))
     for name in ('reference_generator', 'bouc_wen_compensator', 'pi_controller'):
@@ -150,7 +131,7 @@ class Graph:
             if ns:
                 kwargs['namespace'] = ns
                 kwargs['cli_args'] = ['--ros-args', '-r', clock_remap(ns)]
-            self.composed[name] = _node_class(name)(**kwargs)
+            self.composed[name] = node_class(name)(**kwargs)
         self._executor = make_executor(self._ctx)
         for node in self.composed.values():
             self._executor.add_node(node)
@@ -431,14 +412,14 @@ class Collector:
     def __init__(self, client, namespace='', topics=('measurement',), end_ns=None,
                  raw=False):
         from sensor_msgs.msg import JointState
-        from .nodes.common import lockstep_subscription
+        from ..nodes.common import lockstep_subscription
         self._messages = {t: [] for t in topics}
         self._raw = {t: [] for t in topics} if raw else None
         self.last_stamp_ns = -1
         # A stamp past the run's end is nobody's real sample: it must not end the wait.
         self.end_ns = end_ns
         if raw:
-            from .bag.reader import joint_state_stamp_ns
+            from ..bag.reader import joint_state_stamp_ns
             self._stamp_of = joint_state_stamp_ns
         on = self._on_raw if raw else self._on
         self.subscriptions = [
