@@ -18,6 +18,7 @@ import traceback
 import pytest
 
 from piezo_flapper_ros.bag.recorder import typestore, write_bag
+from piezo_flapper_ros.executables import EXECUTABLES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEADLINE_S = 120.0      # generous: nothing here should wait at all; past it is a hang
@@ -25,8 +26,8 @@ BAD_INPUT = 2           # docs/faults.md: every tool's status for bad input
 
 
 def run_forked(module, argv):
-    """Run module.main(argv) in a fork; return (status, stderr text, stdout text)."""
-    main = importlib.import_module(f'piezo_flapper_ros.{module}').main
+    """Run the tool `module`'s main(argv) in a fork; return (status, stderr, stdout text)."""
+    main = importlib.import_module(EXECUTABLES[module]).main
     err_r, err_w = os.pipe()
     out_r, out_w = os.pipe()
     pid = os.fork()

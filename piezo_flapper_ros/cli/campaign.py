@@ -13,15 +13,14 @@ a cost per step, both measured on the runs done.
 """
 
 import argparse
-import glob
 import os
 import sys
 import time
 
 from ..executables import strip_ros_args
-from ..runner import experiment, scenario as scn
-from ..runner.campaign import (identified_compensator, Progress, runs_of, scenario_dir, select,
-                               write_summary)
+from ..runner import scenario as scn
+from ..runner.campaign import (choose, plan_steps, Progress, run_plan, RunFailed, runs_of,
+                               with_identification, write_summary)
 from .experiment import EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_OK, EXIT_RUN_FAILED
 
 
@@ -35,62 +34,24 @@ def main(argv=None):
     ap.add_argument('--only', nargs='*', default=None, help='run only these scenario names')
     args = ap.parse_args(argv)
     try:
-        paths = glob.glob(os.path.join(args.scenarios or scenario_dir(), '*.yaml'))
-        chosen = select(paths, args.full or bool(args.only))
-        if args.only:
-            chosen = [s for s in chosen if s.name in args.only]
-            missing = set(args.only) - {s.name for s in chosen}
-            if missing:
-                raise scn.ScenarioError(f'no scenario named {", ".join(sorted(missing))}')
-        if not chosen:
-            raise scn.ScenarioError('no scenario selected')
+        paths, chosen = choose(args.scenarios, args.full, args.only)
+        chosen = with_identification(paths, chosen)
     except (scn.ScenarioError, FileNotFoundError) as e:
         print(f'campaign: {e}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    # Every compensator comes from an identification run: run each one a chosen run needs.
-    needed = {scn.model_for(s, p) for s in chosen for p in s.profiles}
-    have = {s.identified_model for s in chosen if s.identifies}
-    for model in sorted(needed - have):
-        ident = [s for s in select(paths, True) if s.identifies and s.identified_model == model]
-        if not ident:
-            print(f'campaign: no identification scenario for {model} (identifies: true, '
-                  f'identified_model: {model})', file=sys.stderr)
-            return EXIT_BAD_INPUT
-        chosen = ident[:1] + chosen
     os.makedirs(args.out, exist_ok=True)
     plan = runs_of(chosen)
-    total = 0
-    for s, p in plan:
-        _, _, ref = experiment.prepare(s, p)
-        total += int(round(ref.duration * scn.for_profile(s, p).control_rate_hz))
+    total = plan_steps(plan)
     progress = Progress(total, len(plan))
     print(f"campaign: {len(plan)} {'runs' if len(plan) > 1 else 'run'} "
           f"({'full' if args.full else 'quick subset' if not args.only else 'chosen'}), "
           f'{total:,} lockstep steps; output in {args.out}', flush=True)
-    reports = []
-    identification = {}
     t0 = time.monotonic()
-    for i, (s, p) in enumerate(plan, 1):
-        _, _, ref = experiment.prepare(s, p)
-        progress.started(i, len(plan), s)
-
-        def on_progress(t, i=i, s=s, ref=ref):
-            progress.update(i, len(plan), s, t, ref.duration, s.control_rate_hz)
-
-        comp = identification.get(scn.model_for(s, p), {}).get('values')
-        try:
-            report = experiment.run(s, args.out, args.processes, on_progress=on_progress,
-                                    profile=p, compensator=comp)
-            if s.identifies and s.identified_model not in identification:
-                values, fit = identified_compensator(
-                    os.path.join(args.out, report['scenario']), s.identified_model)
-                identification[s.identified_model] = {'run': report['scenario'],
-                                                      'values': values, 'fit': fit}
-        except (scn.ScenarioError, TimeoutError, RuntimeError, ValueError) as e:
-            print(f'campaign: {s.name}: run failed: {e}', file=sys.stderr)
-            return EXIT_RUN_FAILED
-        reports.append(report)
-        progress.finished(i, len(plan), report)
+    try:
+        reports, identification = run_plan(plan, args.out, args.processes, progress)
+    except RunFailed as e:
+        print(f'campaign: {e}', file=sys.stderr)
+        return EXIT_RUN_FAILED
     summary = write_summary(args.out, reports, args.full, args.processes,
                             time.monotonic() - t0, identification)
     print(f"campaign: {'PASS' if summary['passed'] else 'FAIL'}: {len(reports)} runs, "

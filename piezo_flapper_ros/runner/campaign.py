@@ -44,6 +44,89 @@ def identified_compensator(report_dir, model='bare_apa'):
     return values, report['fit']
 
 
+class RunFailed(RuntimeError):
+    """A campaign run that failed; the message names the scenario."""
+
+
+def choose(folder, full=False, only=None):
+    """Return (scenario paths of `folder`, the scenarios chosen from them).
+
+    The quick subset by default; every scenario with `full`; `only` names the ones to
+    run. ScenarioError (FileNotFoundError for no config/) with a one-line reason.
+    """
+    paths = glob.glob(os.path.join(folder or scenario_dir(), '*.yaml'))
+    chosen = select(paths, full or bool(only))
+    if only:
+        chosen = [s for s in chosen if s.name in only]
+        missing = set(only) - {s.name for s in chosen}
+        if missing:
+            raise scn.ScenarioError(f'no scenario named {", ".join(sorted(missing))}')
+    if not chosen:
+        raise scn.ScenarioError('no scenario selected')
+    return paths, chosen
+
+
+def with_identification(paths, chosen):
+    """Return `chosen` with, first, an identification run for each compensator it needs.
+
+    Every compensator comes from an identification run; ScenarioError when `paths`
+    holds none for a model.
+    """
+    needed = {scn.model_for(s, p) for s in chosen for p in s.profiles}
+    have = {s.identified_model for s in chosen if s.identifies}
+    for model in sorted(needed - have):
+        ident = [s for s in select(paths, True) if s.identifies and s.identified_model == model]
+        if not ident:
+            raise scn.ScenarioError(f'no identification scenario for {model} (identifies: '
+                                    f'true, identified_model: {model})')
+        chosen = ident[:1] + chosen
+    return chosen
+
+
+def plan_steps(plan):
+    """Return the lockstep steps of the (scenario, profile) runs of `plan`."""
+    total = 0
+    for s, p in plan:
+        _, _, ref = experiment.prepare(s, p)
+        total += int(round(ref.duration * scn.for_profile(s, p).control_rate_hz))
+    return total
+
+
+def run_plan(plan, out, processes=False, progress=None):
+    """Run each (scenario, profile) of `plan` into `out`; return (reports, identification).
+
+    An identification run's fit becomes the compensator of the later runs of its model.
+    `progress` (a Progress) hears each start, step and verdict. RunFailed names the
+    scenario of the first run that fails.
+    """
+    reports = []
+    identification = {}
+    for i, (s, p) in enumerate(plan, 1):
+        _, _, ref = experiment.prepare(s, p)
+        if progress is not None:
+            progress.started(i, len(plan), s)
+
+        def on_progress(t, i=i, s=s, ref=ref):
+            if progress is not None:
+                progress.update(i, len(plan), s, t, ref.duration, s.control_rate_hz)
+
+        comp = identification.get(scn.model_for(s, p), {}).get('values')
+        try:
+            report = experiment.run(s, out, processes, on_progress=on_progress,
+                                    profile=p, compensator=comp)
+            if s.identifies and s.identified_model not in identification:
+                values, fit = identified_compensator(
+                    os.path.join(out, report['scenario']), s.identified_model)
+                identification[s.identified_model] = {'run': report['scenario'],
+                                                      'values': values, 'fit': fit}
+        except (scn.ScenarioError, TimeoutError, RuntimeError, ValueError) as e:
+            raise RunFailed(f'{s.name}: run failed: {e}') from None
+        reports.append(report)
+        if progress is not None:
+            progress.finished(i, len(plan), report)
+    return reports, identification
+
+
 def runs_of(chosen):
     """(scenario, profile) pairs in campaign order: the identification run(s) first."""
     ordered = sorted(chosen, key=lambda s: not s.identifies)
