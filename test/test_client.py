@@ -13,7 +13,7 @@ from rcl_interfaces.srv import GetParameters
 from rclpy.context import Context
 from rclpy.task import Future
 
-from piezo_flapper_ros import graph
+from piezo_flapper_ros.runner import graph
 from piezo_flapper_ros.nodes.common import make_executor
 
 
