@@ -74,6 +74,44 @@ def test_reversal_from_the_bound_crosses_zero_where_the_closed_form_says():
     assert h_step(P12, hb, -(u0 + extra)) == pytest.approx(below, rel=1e-12)
 
 
+def _bits(x):
+    return np.float64(x).tobytes()
+
+
+# States and moves around the places the n = 1 step branches: zero, signed zeros, tiny
+# and huge moves, states past the bound, nan and inf.
+_EDGE = [0.0, -0.0, 5e-324, -5e-324, 1e-300, -1e-300, math.inf, -math.inf, math.nan]
+edge_states = st.one_of(st.floats(-2 * P12.h_bound, 2 * P12.h_bound),
+                        st.sampled_from(_EDGE + [P12.h_bound, -P12.h_bound]))
+edge_moves = st.one_of(st.floats(-200.0, 200.0), st.floats(-1e-9, 1e-9),
+                       st.sampled_from(_EDGE + [1e300, -1e300]))
+
+
+@settings(max_examples=600, deadline=None)
+@given(name=st.sampled_from(sorted(bw.NAMED_SETS) + ['mounted']), h0=edge_states,
+       dv=edge_moves)
+def test_unrolled_step_is_the_loop_to_the_bit(name, h0, dv):
+    # h_step's n = 1 path is _h_step_loop (the zero-crossing loop) unrolled with its
+    # coefficients made once per set; every campaign figure depends on those bits
+    # (benchmarks/core_bits.py checks whole runs). 'mounted': the plant's stack.
+    if name == 'mounted':
+        p = BoucWenParams(A=P12.A * 1.6, B=P12.B * 0.44, C=P12.C)
+    else:
+        p = bw.NAMED_SETS[name]
+    assert _bits(h_step(p, h0, dv)) == _bits(bw._h_step_loop(p, h0, dv))
+
+
+def test_degenerate_sets_take_the_loop():
+    # B = |C| makes one decay rate zero: the unrolled path is not used, and the loop
+    # raises where it divides by it, as before.
+    flat = BoucWenParams(B=0.03, C=-0.03)
+    assert flat._exact_n1 is None
+    with pytest.raises(ZeroDivisionError):
+        h_step(flat, 1e-6, 1.0)
+    assert P_N2._exact_n1 is None
+    assert h_step(P_N2, 1e-6, 1.0) == bw._h_step_general(P_N2, 1e-6, 1.0)
+
+
 def test_zero_step_and_rate_independence():
     assert h_step(P12, 3e-6, 0.0) == 3e-6
     # The element has no time: the same voltages give the same outputs however spaced.

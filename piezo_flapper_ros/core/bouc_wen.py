@@ -16,6 +16,7 @@ general n, B and C are in 1/(V·m^(n−1)).
 """
 
 from dataclasses import dataclass
+from functools import cached_property
 import math
 
 from . import thesis
@@ -77,6 +78,18 @@ class BoucWenParams:
                     f'2AB/(B+C) = {self.d - self.min_slope:.6g} m/V')
         return ''
 
+    @cached_property
+    def _exact_n1(self):
+        # h_step's n = 1 coefficients, made once per set: k = B + s·r·C and h∞ = s·A/k for
+        # r == s and r != s, each for s = +1 and s = -1, as h_step's loop computes them.
+        if self.n != 1.0:
+            return None
+        k_same, k_opp = self.B + 1.0 * self.C, self.B + -1.0 * self.C
+        if k_same == 0.0 or k_opp == 0.0:
+            return None     # the loop raises where it divides: let it
+        return (k_same, -k_same, 1.0 * self.A / k_same, -1.0 * self.A / k_same,
+                k_opp, -k_opp, 1.0 * self.A / k_opp, -1.0 * self.A / k_opp)
+
     def scaled_hysteresis(self, factor):
         """Return the same model with the loop width scaled by `factor` (A -> factor·A)."""
         return BoucWenParams(self.A * factor, self.B, self.C, self.d, self.n)
@@ -92,6 +105,36 @@ def h_step(p, h0, dv):
     """Return the hysteresis state after the input moves by dv from state h0 (exact, n = 1)."""
     if dv == 0.0:
         return h0
+    try:
+        c = p._exact_n1
+    except AttributeError:      # a parameter object other than BoucWenParams
+        c = None
+    if c is None:
+        return _h_step_loop(p, h0, dv)
+    # _h_step_loop unrolled (it crosses zero at most once) with its coefficients made
+    # once per set: the same operations on the same operands, so the same bits, faster
+    # (the plant calls this 10 times per 10 kHz step; test_bouc_wen checks the bits).
+    k_same, nk_same, hp_same, hn_same, k_opp, nk_opp, hp_opp, hn_opp = c
+    if dv > 0.0:
+        if h0 < 0.0:
+            u0 = math.log1p(-h0 / hp_opp) / k_opp
+            if u0 < dv:
+                return hp_same + (0.0 - hp_same) * math.exp(nk_same * (dv - u0))
+            return hp_opp + (h0 - hp_opp) * math.exp(nk_opp * dv)
+        return hp_same + (h0 - hp_same) * math.exp(nk_same * dv)
+    if dv < 0.0:
+        u = -dv
+        if h0 > 0.0:
+            u0 = math.log1p(-h0 / hn_opp) / k_opp
+            if u0 < u:
+                return hn_same + (0.0 - hn_same) * math.exp(nk_same * (u - u0))
+            return hn_opp + (h0 - hn_opp) * math.exp(nk_opp * u)
+        return hn_same + (h0 - hn_same) * math.exp(nk_same * u)
+    return h0       # dv is nan: no move
+
+
+def _h_step_loop(p, h0, dv):
+    # The step as first written, for n != 1 and degenerate sets, and h_step's reference.
     if p.n != 1.0:
         return _h_step_general(p, h0, dv)
     s = 1.0 if dv > 0.0 else -1.0

@@ -76,33 +76,36 @@ class InverseBoucWen:
         if not math.isfinite(y_ref):
             raise ValueError('non-finite displacement reference')
         p = self.params
+        d = p.d
         target = y_ref / self.stroke_gain
         v0, h0 = self.v, self.h
-
-        def residual(v):
-            return p.d * v - h_step(p, h0, v - v0) - target
-
+        # The residual d·V − ĥ(V) − target, with ĥ(V) = h_step(p, h0, V − v0), is written
+        # out where it is needed so each ĥ is computed once (the state kept is the last).
         lo, hi = self.v_min, self.v_max
-        r_lo, r_hi = residual(lo), residual(hi)
-        if r_lo >= 0.0:
+        h = h_step(p, h0, lo - v0)
+        if d * lo - h - target >= 0.0:
             v = lo
-        elif r_hi <= 0.0:
-            v = hi
         else:
-            v = min(max(v0 + (target - (p.d * v0 - h0)) / p.d, lo), hi)
-            for _ in range(50):
-                r = residual(v)
-                if r > 0.0:
-                    hi = v
+            h = h_step(p, h0, hi - v0)
+            if d * hi - h - target <= 0.0:
+                v = hi
+            else:
+                v = min(max(v0 + (target - (d * v0 - h0)) / d, lo), hi)
+                for _ in range(50):
+                    h = h_step(p, h0, v - v0)
+                    r = d * v - h - target
+                    if r > 0.0:
+                        hi = v
+                    else:
+                        lo = v
+                    if abs(r) <= 1e-15 or hi - lo <= 1e-12:
+                        break
+                    slope = d - slope_dh_dv(p, h, v - v0)
+                    nxt = v - r / slope if slope > 0.0 else 0.5 * (lo + hi)
+                    v = nxt if lo < nxt < hi else 0.5 * (lo + hi)
                 else:
-                    lo = v
-                if abs(r) <= 1e-15 or hi - lo <= 1e-12:
-                    break
-                h = h_step(p, h0, v - v0)
-                slope = p.d - slope_dh_dv(p, h, v - v0)
-                nxt = v - r / slope if slope > 0.0 else 0.5 * (lo + hi)
-                v = nxt if lo < nxt < hi else 0.5 * (lo + hi)
-        self.h = h_step(p, h0, v - v0)
+                    h = h_step(p, h0, v - v0)   # the last Newton step's v is untried
+        self.h = h
         self.v = v
         return v
 

@@ -4,6 +4,7 @@ The PI controller node calls `LoopController.step` with exactly the values it re
 topics, so a lockstep run of the node graph and `simulate()` here produce the same numbers.
 """
 
+from array import array
 from dataclasses import dataclass
 import math
 
@@ -240,19 +241,24 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     dt_ctrl = dt_ns * 1e-9
     duration = reference.duration if duration is None else duration
     n = int(round(duration * rate_hz)) + 1
-    rows = np.full((n, 8), np.nan)
+    # One column of doubles per RunRecord field, filled step by step: cheaper per step
+    # than a numpy row, and the same bits.
+    cols = [array('d', bytes(8 * n)) for _ in range(8)]
+    c_t, c_r, c_ff, c_u, c_v, c_sg, c_laser, c_x = cols
     est = np.empty((n, 3)) if is_adaptive else None
     out = plant.output
+    value = reference.value
+    open_loop = mode == 'open_loop'
     for k in range(n):
         t = k * dt_ns * 1e-9
-        r = float(reference.value(t))
+        r = float(value(t))
         ff = math.nan
         if need_ff:
             if is_adaptive:
                 comp.set_drive(plant.drive_mode)
                 comp.observe(out.v_piezo, out.strain_gauge, dt_ctrl)
             ff = comp.step(preview.step(r))
-        if mode == 'open_loop':
+        if open_loop:
             u = ctrl.step(dt_ctrl, ref_voltage=r)
         else:
             u = ctrl.step(dt_ctrl, ref_displacement=r, feedforward=ff,
@@ -260,8 +266,15 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
         if is_adaptive:
             q = comp.params
             est[k] = (q.A, q.B, q.C)
-        rows[k] = (t, r, ff, u, out.v_piezo, out.strain_gauge, out.laser, out.x_flapper)
+        c_t[k] = t
+        c_r[k] = r
+        c_ff[k] = ff
+        c_u[k] = u
+        c_v[k] = out.v_piezo
+        c_sg[k] = out.strain_gauge
+        c_laser[k] = out.laser
+        c_x[k] = out.x_flapper
         while changes and t >= changes[0][0]:
             plant.set_params(changes.pop(0)[1])
         out = plant.step(u, dt)
-    return RunRecord(*(rows[:, i].copy() for i in range(8)), estimate=est)
+    return RunRecord(*(np.frombuffer(c, dtype=float).copy() for c in cols), estimate=est)

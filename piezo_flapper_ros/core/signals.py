@@ -74,6 +74,10 @@ class Reference:
 
     def value(self, t):
         """Evaluate the signal at ``t`` (s, scalar or array); returns float or ndarray."""
+        if type(t) is float and 0.0 < t < self.duration:
+            # A run's per-step call: the clip leaves t alone and _raw gets the float64
+            # scalar it gets below, without np.clip's few microseconds.
+            return float(self._raw(np.float64(t)))
         ta = np.asarray(t, dtype=float)
         out = self._raw(np.clip(ta, 0.0, self.duration))
         if ta.ndim == 0:
