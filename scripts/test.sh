@@ -7,9 +7,10 @@ cd "$repo"
 # does not keep its deadlines). --durations: the slowest tests, against pytest.ini's timeout.
 # -n: test files spread over PFR_TEST_WORKERS pytest-xdist workers (2, for this 2-core
 # machine; 0 runs them in this process), whole files each (--dist loadfile) so that a
-# module's shared runs are made once; a test marked `alone` runs with none beside it.
+# module's shared runs are made once, in test/conftest.py's order (longest files first,
+# --no-loadscope-reorder keeps it); a test marked `alone` runs with none beside it.
 pytest=(python -m pytest -rs --durations=10 -n "${PFR_TEST_WORKERS:-2}" --dist loadfile
-        test "$@")
+        --no-loadscope-reorder test "$@")
 # Fast DDS leaves its shared-memory files in /dev/shm when a process is SIGKILLed, as the
 # fault tests do. As root the suite gets a /dev/shm of its own (a private mount namespace
 # and tmpfs) that goes with it; otherwise test/conftest.py removes, at the end, the

@@ -216,6 +216,35 @@ def remove_stale_shm(before):
     return removed
 
 
+# The order files are handed to the workers (scripts/test.sh keeps it with
+# --no-loadscope-reorder): under --dist loadfile a worker takes whole files, so the
+# longest go first and the short ones fill in at the end (longest first); a long file
+# handed out last would run on alone at the end. Longest first as measured with one core
+# busy (docs/testing.md). The files of `alone` tests go last: an `alone` test waits for
+# the other worker's test under way, which at the end is a short one or none.
+LONGEST_FIRST = ('test_thesis_core.py', 'test_campaign.py', 'test_identification.py',
+                 'test_beyond_thesis_graph.py', 'test_graph.py', 'test_bag_recorder.py',
+                 'test_install.py', 'test_multihost.py', 'test_faults.py',
+                 'test_robustness.py', 'test_tuning.py', 'test_shutdown.py',
+                 'test_adaptive.py', 'test_drive_select.py')
+ALONE_LAST = ('test_bridge_adversarial.py', 'test_hardware_bridge.py', 'test_realtime.py')
+
+
+def _file_rank(item):
+    name = os.path.basename(str(item.path))
+    if name in LONGEST_FIRST:
+        return (0, LONGEST_FIRST.index(name))
+    if name in ALONE_LAST:
+        return (2, ALONE_LAST.index(name))
+    return (1, 0)
+
+
+def pytest_collection_modifyitems(config, items):
+    # A stable sort on the file alone: each file's tests keep their order, and the
+    # files not named keep theirs.
+    items.sort(key=_file_rank)
+
+
 def pytest_configure(config):
     # Only when workers will be started (-n): a plain run has nobody to wait for.
     if not _worker(config) and getattr(config.option, 'numprocesses', None):
