@@ -386,7 +386,10 @@ class Plant:
             n = max(1, int(math.ceil(dt * p.internal_rate_hz - 1e-9)))
             ds = dt / n
             phi, gam = discretise_mode(2.0 * math.pi * p.mode_hz, p.damping_ratio, ds)
-            c = (n, ds, phi[0, 0], phi[0, 1], phi[1, 0], phi[1, 1], gam[0], gam[1],
+            # Python floats, not numpy scalars: the same doubles, a quarter less time per
+            # step in the inner loop below (benchmarks/core_bits.py checks the bits).
+            c = (n, ds, float(phi[0, 0]), float(phi[0, 1]), float(phi[1, 0]), float(phi[1, 1]),
+                 float(gam[0]), float(gam[1]),
                  1.0 - math.exp(-2.0 * math.pi * p.amp_bandwidth_hz * ds),
                  p.slew_v_per_s * ds,
                  1.0 - math.exp(-2.0 * math.pi * p.charge_corner_hz * ds))
