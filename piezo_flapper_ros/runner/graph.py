@@ -478,8 +478,8 @@ def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, li
     only makes a run take longer), or NodeDied (a RuntimeError naming the node, its
     pid and signal) as soon as a node process exits, instead of waiting forever. Before
     raising NodeDied it goes on spinning while the plant is alive, for at most
-    `linger_s` s of wall time (default:
-    the plant's lockstep_watchdog_s + 1 s), until the plant has raised its fault and
+    `linger_s` s of wall time (default: the plant's lockstep_watchdog_s + LINGER_MARGIN_S),
+    until the plant has raised its fault and
     its piezo voltage has reached safe_voltage: the safe state lands in what is
     recorded (docs/faults.md).
     """
@@ -539,7 +539,7 @@ def _linger(client, graph, collector, linger_s, faults):
     # has reached its safe state, or has died too, or linger_s has passed.
     plant = graph.node_params.get('plant_simulator', {})
     if linger_s is None:
-        linger_s = float(plant.get('lockstep_watchdog_s', 5.0)) + 1.0
+        linger_s = float(plant.get('lockstep_watchdog_s', 5.0)) + LINGER_MARGIN_S
     safe = float(plant.get('safe_voltage', 0.0))
 
     def safe_state():
@@ -549,8 +549,27 @@ def _linger(client, graph, collector, linger_s, faults):
         return bool(faults) and bool(msgs) and all(
             abs(v - safe) <= SAFE_VOLTAGE_TOL_V for v in msgs[-1].effort)
 
-    client.spin_until(safe_state, linger_s)
+    watchdog = float(plant.get('lockstep_watchdog_s', 5.0))
+    t0 = time.monotonic()
+    progress = [collector.last_stamp_ns, t0]
 
+    def done():
+        if safe_state():
+            return True
+        now = time.monotonic()
+        if collector.last_stamp_ns != progress[0]:
+            progress[:] = [collector.last_stamp_ns, now]
+        # Still stepping after the watchdog's time: a node outside the loop died, and no
+        # fault will come (the old 1 s margin, for that case only).
+        return now - t0 > watchdog + 1.0 and now - progress[1] < 1.0
+
+    client.spin_until(done, linger_s)
+
+
+# A bound for a plant that never reaches its safe state, not a wait: the linger ends as
+# soon as it does, or once the loop is seen stepping past the watchdog's time. A
+# fresh-clone run at load ~12 saw the fault miss a 1 s margin twice (test_faults).
+LINGER_MARGIN_S = 30.0
 
 # The piezo voltage counts as at safe_voltage within this (the drive's noise-free
 # amplifier settles to well below it within a few steps; docs/faults.md).
