@@ -538,8 +538,9 @@ def _linger(client, graph, collector, linger_s, faults):
     # After a death, keep the rest of the graph (and the recorder) going until the plant
     # has reached its safe state, or has died too, or linger_s has passed.
     plant = graph.node_params.get('plant_simulator', {})
+    watchdog = float(plant.get('lockstep_watchdog_s', 5.0))
     if linger_s is None:
-        linger_s = float(plant.get('lockstep_watchdog_s', 5.0)) + LINGER_MARGIN_S
+        linger_s = watchdog + LINGER_MARGIN_S
     safe = float(plant.get('safe_voltage', 0.0))
 
     def safe_state():
@@ -549,7 +550,6 @@ def _linger(client, graph, collector, linger_s, faults):
         return bool(faults) and bool(msgs) and all(
             abs(v - safe) <= SAFE_VOLTAGE_TOL_V for v in msgs[-1].effort)
 
-    watchdog = float(plant.get('lockstep_watchdog_s', 5.0))
     t0 = time.monotonic()
     progress = [collector.last_stamp_ns, t0]
 
