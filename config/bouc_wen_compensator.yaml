@@ -40,8 +40,8 @@
     adaptive_noise_m: 6.078586497890295e-08
     # Delay of the sampled displacement behind the sampled voltage, compensated in the rows [s]; mode 2 zeta/omega_n less the amplifier lead, at 10 kHz, core/adaptive.py
     adaptive_lag_s: 1.3892243377581355e-05
-    # Seed of the charge-drive estimate: the seed's A times this (charge drive narrows the loop); the estimate in use follows the charge_drive entry of each measurement [1]; plant charge_hysteresis_factor, docs/model.md section 6, Table 17; read-only
-    adaptive_charge_factor: 0.065
+    # Seed of the charge-drive estimate: the seed's A times this (charge drive narrows the loop); the estimate in use follows the charge_drive entry of each measurement [1]; Table 17 at 10 Hz over Table 15 at 1 Hz, 0.8 / 14.97; read-only
+    adaptive_charge_factor: 0.053440213760855046
     # The feedforward for step j uses the measurements up to step j minus this (>= the reference lookahead keeps the pipeline full); reference_generator.lookahead_steps; read-only
     adaptive_delay_steps: 2
     # A reference stamped more than this ahead of the plant's time as this node knows it is refused (pi_controller's parameter) [s]; docs/faults.md, "Stamps ahead of the plant"; read-only

@@ -65,6 +65,7 @@ import numpy as np
 from .bouc_wen import BoucWenParams, h_step
 from .compensator import InverseBoucWen
 from .identification import _sums
+from . import thesis
 
 NAMES = ('A', 'B', 'C')
 
@@ -385,8 +386,9 @@ def charge_seed(params, charge_factor):
 class DriveAdaptiveInverse:
     """One AdaptiveInverseBoucWen per amplifier drive, swapped at a hand-over.
 
-    Charge drive cuts the stack's hysteresis to a fraction of voltage drive's (the plant's
-    charge_hysteresis_factor κ = 0.05, docs/model.md §6, Table 17). A single estimator
+    Charge drive cuts the stack's hysteresis to a fraction of voltage drive's (the default
+    plant's κ = 0.065, docs/model.md §6; the seed's fraction is the thesis's own ratio,
+    thesis.CHARGE_HYSTERESIS_RATIO 0.053, not the plant's). A single estimator
     carried across the hand-over inverted the wide voltage-drive loop on a nearly linear
     stack for cycles (14 % hysteresis cycles at 100 Hz) and then, B and C barely
     excited, wandered near the invertibility margin (bursts of 12 %): 2.91 % over 20
@@ -398,7 +400,7 @@ class DriveAdaptiveInverse:
     """
 
     def __init__(self, params=None, stroke_gain=1.0, v_min=-20.0, v_max=150.0,
-                 settings=None, charge_factor=0.05, drive='voltage'):
+                 settings=None, charge_factor=thesis.CHARGE_HYSTERESIS_RATIO, drive='voltage'):
         if drive not in DRIVES:
             raise ValueError(f'drive must be one of {", ".join(DRIVES)}')
         if not 0.0 < charge_factor <= 1.0:

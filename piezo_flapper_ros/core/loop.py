@@ -14,6 +14,7 @@ from .adaptive import AdaptiveSettings, DriveAdaptiveInverse, settings_for_plant
 from .bouc_wen import BoucWenParams
 from .compensator import InverseBoucWen, ReferencePreview
 from .pi import PIController, PIGains
+from . import thesis
 
 # Section 4.3 / Fig. 41: open loop, feedforward compensator only, PI only, PI + compensator.
 MODES = ('open_loop', 'feedforward', 'pi', 'pi_feedforward')
@@ -192,7 +193,7 @@ class RunRecord:
 
 def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains=None,
              compensator_params=None, duration=None, adaptive=None, plant_changes=(),
-             lead_periods=0.0, charge_factor=0.05):
+             lead_periods=0.0, charge_factor=thesis.CHARGE_HYSTERESIS_RATIO):
     """Run the loop in process, with the same step order the node graph uses.
 
     Step k: the plant's sample at t_k (strain gauge) and the reference at t_k give the
@@ -200,8 +201,8 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
 
     ``adaptive`` (feedforward modes only): True, or AdaptiveSettings, runs the
     compensator as an AdaptiveInverseBoucWen seeded with compensator_params (True:
-    settings_for_plant of the initial plant at rate_hz); it observes the plant's piezo voltage and
-    strain gauge at t_k before making the feedforward at t_k, and RunRecord.estimate
+    settings_for_plant of the default PlantParams at rate_hz); it observes the plant's
+    piezo voltage and strain gauge at t_k before making the feedforward at t_k, and RunRecord.estimate
     holds the (A, B, C) it used. ``plant_changes``: (t_s, PlantParams) pairs, each
     applied with Plant.set_params at the first step with t_k >= t_s (a live change).
     ``lead_periods``: the compensator inverts the reference this many periods ahead
@@ -213,7 +214,8 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     need_ff = mode in ('feedforward', 'pi_feedforward')
     if is_adaptive and not need_ff:
         raise ValueError('adaptive needs a feedforward mode (feedforward or pi_feedforward)')
-    from .plant import Plant     # here: pi_controller imports this module for LoopController
+    # Here: pi_controller imports this module for LoopController.
+    from .plant import Plant, PlantParams
     plant = Plant(plant_params)
     p = plant.params
     # The compensator's model is its own (the compensator node's default, Table 12, unless
@@ -226,7 +228,9 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     if is_adaptive:
         settings = adaptive
         if not isinstance(adaptive, AdaptiveSettings):
-            settings = settings_for_plant(p, rate_hz)
+            # The nominal thesis plant's noise and lag, as the node's defaults: the
+            # running plant's own figures are not the compensator's to know (issue 18).
+            settings = settings_for_plant(PlantParams(), rate_hz)
         comp = DriveAdaptiveInverse(compensator_params, p.stroke_gain,
                                     g.u_min, g.u_max, settings, charge_factor,
                                     plant.drive_mode)

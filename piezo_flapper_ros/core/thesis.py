@@ -121,6 +121,10 @@ CYCLES = 5
 
 # Table 17: charge amplifier, open loop, 0-15 um, 5 cycles; hysteresis %.
 TABLE17 = {1.0: 3.0, 10.0: 0.8, 100.0: 1.8}
+# What charge drive leaves of voltage drive's hysteresis, as the thesis measured it:
+# Table 17 at 10 Hz (above the DC corner, below the dynamics) over Table 15's 1 Hz sine,
+# the nearest voltage-drive sine. The compensator's seed, never the plant's fitted value.
+CHARGE_HYSTERESIS_RATIO = TABLE17[10.0] / BW_TABLE15['1Hz_sine']['hys_percent']
 
 # Section 4.4: step rise time and the chirp.
 STEP_RISE_TIME_S = 1.15e-3

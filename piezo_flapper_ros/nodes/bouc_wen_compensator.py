@@ -36,6 +36,7 @@ from ..core.adaptive import DriveAdaptiveInverse, settings_for_plant
 from ..core.bouc_wen import BoucWenParams
 from ..core.compensator import InverseBoucWen, ReferencePreview
 from ..core.plant import PlantParams
+from ..core import thesis
 from ..ros.joint_state import build, decoding
 
 _P = PlantParams()
@@ -74,10 +75,10 @@ SPECS = [_MODEL[n] for n in ('bouc_wen_A', 'bouc_wen_B', 'bouc_wen_C', 'bouc_wen
           'sampled voltage, compensated in the rows', 's',
           'mode 2 zeta/omega_n less the amplifier lead, at 10 kHz, core/adaptive.py',
           min=0.0, max=0.01),
-    Param('adaptive_charge_factor', _P.charge_hysteresis_factor, 'Seed of the charge-drive '
-          'estimate: the seed\'s A times this (charge drive narrows the loop); the estimate '
-          'in use follows the charge_drive entry of each measurement', '1',
-          'plant charge_hysteresis_factor, docs/model.md section 6, Table 17', min=1e-3,
+    Param('adaptive_charge_factor', thesis.CHARGE_HYSTERESIS_RATIO, 'Seed of the '
+          'charge-drive estimate: the seed\'s A times this (charge drive narrows the loop); '
+          'the estimate in use follows the charge_drive entry of each measurement', '1',
+          'Table 17 at 10 Hz over Table 15 at 1 Hz, 0.8 / 14.97', min=1e-3,
           max=1.0, read_only=True),
     Param('adaptive_delay_steps', 2, 'The feedforward for step j uses the measurements up to '
           'step j minus this (>= the reference lookahead keeps the pipeline full)', '',
@@ -121,7 +122,9 @@ class BoucWenCompensator(Node):
         self.observed_ns = None
         self.ref_stamps = deque(maxlen=v['adaptive_delay_steps'] + 1)
         self.waiting = []       # (stamp ns, displacement m) references held for their data
-        self.estimate_pub = self.create_publisher(JointState, 'compensator_estimate', 10)
+        # Deep and reliable as the loop's topics: a depth of 10 lost estimates to a
+        # collector that lagged 10 rows (a composed-vs-processes comparison failed so).
+        self.estimate_pub = lockstep_publisher(self, JointState, 'compensator_estimate')
         # Raw: read from the CDR without building a JointState (ros/joint_state.py).
         sim = self.bound.sim_time
         lockstep_subscription(self, JointState, 'reference', decoding(
