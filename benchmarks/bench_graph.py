@@ -43,8 +43,9 @@ sys.path.insert(0, ROOT)
 
 from piezo_flapper_ros.runner.graph import (Client, Collector, Graph,  # noqa: E402
                                             graph_parameters, run_lockstep)
-from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,  # noqa: E402
-                                            lockstep_subscription, make_executor)
+from piezo_flapper_ros.ros.messages import joint_state  # noqa: E402
+from piezo_flapper_ros.ros.node_runner import make_executor  # noqa: E402
+from piezo_flapper_ros.ros.qos import lockstep_publisher, lockstep_subscription  # noqa: E402
 
 EXECUTORS = ('lean', 'single')
 

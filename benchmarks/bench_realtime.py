@@ -108,7 +108,7 @@ def run(seconds, rate, analyzer, tmp):
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
-    from piezo_flapper_ros.nodes.common import make_executor
+    from piezo_flapper_ros.ros.node_runner import make_executor
 
     stats = os.path.join(tmp, 'target_stats.json')
     key_file = os.path.join(tmp, 'bridge.key')      # protocol version 2: a shared key
@@ -225,7 +225,7 @@ def run_graph(seconds, rate, processes):
     """Run the five nodes in real time (plant_simulator clock); return its counters."""
     from diagnostic_msgs.msg import DiagnosticArray
     from piezo_flapper_ros.runner.graph import Client, Graph, graph_parameters
-    from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+    from piezo_flapper_ros.schema.pi_controller import REALTIME_GAINS
     stroke = thesis.CLOSED_LOOP_STROKE_M
     gains = REALTIME_GAINS[500.0 if rate <= 500.0 else 1000.0]
     params = graph_parameters({

@@ -122,8 +122,8 @@ def core_runs(out, full):
 def scenario_runs(out, steps):
     """Make the core run of every scenario under each profile (its node parameters)."""
     from piezo_flapper_ros.runner import experiment, scenario as scn
-    from piezo_flapper_ros.nodes import bouc_wen_compensator as bwc, pi_controller as pic
-    from piezo_flapper_ros.nodes import plant_simulator as ps
+    from piezo_flapper_ros.schema import bouc_wen_compensator as bwc, pi_controller as pic
+    from piezo_flapper_ros.schema import plant_simulator as ps
     d = os.path.join(ROOT, 'config', 'scenarios')
     for name in sorted(os.listdir(d)):
         sc = scn.load(os.path.join(d, name))

@@ -23,8 +23,8 @@ EXECUTABLES = {
     'target_emulator': 'piezo_flapper_ros.nodes.target_emulator',
 }
 
-# The nodes a graph runs, in start order: executable -> (node class, the module's spec lists
-# whose parameters a scenario may set for it).
+# The nodes a graph runs, in start order: executable -> (node class, the spec lists of its
+# schema module, schema/<executable>.py, whose parameters a scenario may set for it).
 GRAPH_NODES = {
     'plant_simulator': ('PlantSimulator', ('MODEL_SPECS', 'RUN_SPECS')),
     'reference_generator': ('ReferenceGenerator', ('SPECS',)),
@@ -52,8 +52,11 @@ def node_class(name):
 
 
 def node_specs(name):
-    """Return the parameter specs a scenario may set for graph node `name`."""
-    module = _graph_module(name)
+    """Return the parameter specs a scenario may set for graph node `name` (no rclpy)."""
+    import importlib
+    if name not in GRAPH_NODES:
+        raise ValueError(f'unknown node {name!r}')
+    module = importlib.import_module(f'piezo_flapper_ros.schema.{name}')
     return [spec for attr in GRAPH_NODES[name][1] for spec in getattr(module, attr)]
 
 

@@ -23,9 +23,9 @@ from piezo_flapper_ros.bridge.safety import START_GRACE_S
 from piezo_flapper_ros.runner.children import die_with_parent
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.runner.graph import Client, Collector, Graph
-from piezo_flapper_ros.nodes import pi_controller, reference_generator
-from piezo_flapper_ros.nodes.common import stamp_to_ns
-from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+from piezo_flapper_ros.schema import pi_controller, reference_generator
+from piezo_flapper_ros.schema.timing import stamp_to_ns
+from piezo_flapper_ros.schema.pi_controller import REALTIME_GAINS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 500.0           # Hz, module docstring

@@ -11,7 +11,8 @@ import time
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 
-from piezo_flapper_ros.nodes.common import lockstep_subscription, stamp_to_ns
+from piezo_flapper_ros.ros.qos import lockstep_subscription
+from piezo_flapper_ros.schema.timing import stamp_to_ns
 
 
 class BySender:

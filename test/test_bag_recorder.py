@@ -30,7 +30,8 @@ from piezo_flapper_ros.bag.reader import (decode_joint_state, encode_joint_state
 from piezo_flapper_ros.bag.recorder import (BagRecorder, RecorderError, snapshot_parameters,
                                             write_bag)
 from piezo_flapper_ros.runner.graph import Client, Graph, graph_parameters
-from piezo_flapper_ros.nodes.common import make_executor, stamp_to_ns
+from piezo_flapper_ros.ros.node_runner import make_executor
+from piezo_flapper_ros.schema.timing import stamp_to_ns
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RATE = 10000.0                     # Hz, control rate of the runs

@@ -13,15 +13,16 @@ from piezo_flapper_ros.bag.settings import AnalysisError, DEFAULT_OUTPUT, resolv
 from bag_runs import analyze_bag, CYCLES, F, sine_run, START, TOPICS, ts
 
 
-def test_defaults_mirror_the_online_analyzer_node():
-    # The input limits are core/limits.py's for both, so only the copies are compared.
+def test_defaults_are_the_online_analyzer_nodes():
+    # One schema for both (schema/hysteresis_analyzer.py, schema/topics.py): no copies.
     from piezo_flapper_ros.bag import settings
-    from piezo_flapper_ros.nodes import hysteresis_analyzer as node
+    from piezo_flapper_ros.schema import hysteresis_analyzer as node, topics
     defaults = {p.name: p.default for p in node.SPECS}
-    assert settings.DEFAULT_INPUT == defaults['input_signal']
-    assert settings.DEFAULT_OUTPUT == defaults['output_signal']
+    assert settings.DEFAULT_INPUT == defaults['input_signal'] == 'reference'
+    assert settings.DEFAULT_OUTPUT == defaults['output_signal'] == 'laser'
     assert settings.DEFAULT_SAMPLE_RATE_HZ == defaults['sample_rate_hz']
-    assert analysis.ONLINE_FIGURES == node.FIGURES
+    assert analysis.ONLINE_FIGURES == topics.ANALYSIS_FIGURES
+    assert analysis.ESTIMATE_NAMES == ('A', 'B', 'C', 'd')
 
 
 def test_settings_fall_back_from_run_info_to_snapshot_to_events():

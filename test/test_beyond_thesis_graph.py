@@ -18,8 +18,8 @@ from piezo_flapper_ros.core.metrics import inner_mean
 from piezo_flapper_ros.core.plant import MODEL_TERMS, PlantParams
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
-from piezo_flapper_ros.nodes import plant_simulator
-from piezo_flapper_ros.nodes.common import stamp_to_ns
+from piezo_flapper_ros.schema import plant_simulator
+from piezo_flapper_ros.schema.timing import stamp_to_ns
 
 RATE = 10000.0
 DT_NS = 100_000

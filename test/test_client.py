@@ -14,7 +14,7 @@ from rclpy.context import Context
 from rclpy.task import Future
 
 from piezo_flapper_ros.runner import graph
-from piezo_flapper_ros.nodes.common import make_executor
+from piezo_flapper_ros.ros.node_runner import make_executor
 
 
 def test_unanswered_request_is_sent_again_on_the_same_client(monkeypatch):

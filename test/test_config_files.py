@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from piezo_flapper_ros.nodes import params_file as pf
+from piezo_flapper_ros.schema import params_file as pf
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -23,7 +23,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.timer import TimerInfo
 from std_msgs.msg import Float64
 
-from piezo_flapper_ros.nodes.common import make_executor
+from piezo_flapper_ros.ros.node_runner import make_executor
 from piezo_flapper_ros.ros import executor as lean
 from piezo_flapper_ros.ros.executor import LeanExecutor
 

@@ -16,7 +16,7 @@ from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import analyze_cycles, inner_mean
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
-from piezo_flapper_ros.nodes.common import joint_state
+from piezo_flapper_ros.ros.messages import joint_state
 
 RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)
 DT_NS = 100_000
@@ -181,9 +181,9 @@ def test_first_reference_waits_for_its_subscribers_until_the_plant_re_sends():
     # (lockstep_timeout_s) then starts the run from its first step.
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import JointState
-    from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
-                                                lockstep_subscription)
-    from piezo_flapper_ros.nodes.plant_simulator import MEASUREMENT_NAMES
+    from piezo_flapper_ros.ros.messages import joint_state
+    from piezo_flapper_ros.ros.qos import lockstep_publisher, lockstep_subscription
+    from piezo_flapper_ros.schema.topics import MEASUREMENT_NAMES
     from piezo_flapper_ros.nodes.reference_generator import ReferenceGenerator
     client = Client()
     gen = ReferenceGenerator(context=client.ctx, parameter_overrides=[
@@ -402,7 +402,7 @@ def test_second_actuator_started_later_leaves_the_first_alone():
     # first is more than MAX_FUTURE_NS (1 s) into its run. The plants re-send a step
     # after 5 s without its drive, not 1 s: the count of re-sends below is the loop's
     # pace, and beside a second test worker one step once took just over 1 s.
-    from piezo_flapper_ros.nodes.common import MAX_FUTURE_NS
+    from piezo_flapper_ros.schema.timing import MAX_FUTURE_NS
     rate, f, cycles1, cycles2 = 1000.0, 1.0, 3, 1
     dt_ns = int(round(1e9 / rate))
 
@@ -469,7 +469,7 @@ def test_plant_and_nodes_name_a_shared_clock():
     from rclpy.context import Context
 
     from piezo_flapper_ros.runner.graph import clock_remap
-    from piezo_flapper_ros.nodes.common import shared_clock
+    from piezo_flapper_ros.ros.guards import shared_clock
     from piezo_flapper_ros.nodes.plant_simulator import PlantSimulator
 
     ctx = Context()
@@ -483,7 +483,7 @@ def test_plant_and_nodes_name_a_shared_clock():
         own = PlantSimulator(context=ctx, namespace='/act3',
                              cli_args=['--ros-args', '-r', clock_remap('/act3')])
         nodes.append(own)
-        assert own.clock_pub.topic_name == '/act3/clock'
+        assert own.stepper.clock_pub.topic_name == '/act3/clock'
         deadline = time.monotonic() + 30.0
         while first.count_publishers('/clock') < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -491,8 +491,8 @@ def test_plant_and_nodes_name_a_shared_clock():
         assert why.startswith('2 publishers on /clock: a second actuator'), why
         assert '-r /clock:=<namespace>/clock' in why
         assert shared_clock(own) == ''
-        first._check_clock()
-        assert first._clock_shared
+        first.stepper.check_clock()
+        assert first.stepper.clock_shared
     finally:
         for n in nodes:
             n.destroy_node()

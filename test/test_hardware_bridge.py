@@ -26,8 +26,8 @@ from piezo_flapper_ros.core.pi import PIGains
 from piezo_flapper_ros.core.plant import Plant, PlantParams
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
-from piezo_flapper_ros.nodes.common import stamp_to_ns
-from piezo_flapper_ros.nodes.plant_simulator import APPLIED_NAMES
+from piezo_flapper_ros.schema.timing import stamp_to_ns
+from piezo_flapper_ros.schema.topics import APPLIED_NAMES
 
 from bridge_rig import (Bridge, bridge_params, CYCLES, Diagnostics, DT, DT_NS, F, GAINS,
                         INTERNAL_RATE_HZ, JOIN_RAMP_S, LOOKAHEAD, PERIOD_N, PLANT_PRIO, RATE,

@@ -22,7 +22,7 @@ from piezo_flapper_ros.bridge import protocol as P
 from piezo_flapper_ros.bridge.keys import load_key
 from piezo_flapper_ros.bridge.safety import ESTOP_WINDOW_M, START_GRACE_S
 from piezo_flapper_ros.runner.graph import Client
-from piezo_flapper_ros.nodes.common import stamp_to_ns
+from piezo_flapper_ros.schema.timing import stamp_to_ns
 
 from bridge_rig import (Bridge, bridge_params, Diagnostics, DT, DT_NS, free_port, key_file_for,
                         Loop, measurements_from_bag, process_env, RATE, stamps_of, start_process,

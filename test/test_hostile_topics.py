@@ -15,8 +15,10 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from piezo_flapper_ros.nodes.common import (MAX_FUTURE_NS, joint_state, STAMP_DRIFT,
-                                            STAMP_HORIZON_S, STAMP_LEAD_S, StampBuffer)
+from piezo_flapper_ros.ros.guards import StampBuffer
+from piezo_flapper_ros.ros.messages import joint_state
+from piezo_flapper_ros.schema.timing import (MAX_FUTURE_NS, STAMP_DRIFT, STAMP_HORIZON_S,
+                                             STAMP_LEAD_S)
 from piezo_flapper_ros.ros.joint_state import decode
 
 DT_NS = 100_000             # 10 kHz lockstep step

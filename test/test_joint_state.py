@@ -10,7 +10,7 @@ import struct
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
-from piezo_flapper_ros.nodes.common import joint_state
+from piezo_flapper_ros.ros.messages import joint_state
 from piezo_flapper_ros.ros.joint_state import build, clock_cdr, decode, decoding
 
 # Shapes the loop publishes (measurement, reference, feedforward, drive), an empty one,

@@ -1,9 +1,10 @@
 """The house plan's rules that a reader cannot see at a glance (issue 19).
 
 No import circle in the package, lazy imports inside functions included (the one there
-was, nodes/common.py <-> nodes/params_file.py, went through two of them); and the layers
-meant to run without ROS (core/, bridge/, the parameter-file checker) import no rclpy;
-at most three loose modules at the package's top level, and argparse only in cli/.
+was, nodes/common.py <-> nodes/params_file.py, went through two of them); the layers
+meant to run without ROS (core/, bridge/, schema/) import no rclpy; at most three loose
+modules at the package's top level; argparse only in cli/; no module over 600 lines in
+the package or test/; and each module of nodes/ one Node class and main().
 """
 
 import ast
@@ -84,7 +85,7 @@ def test_the_checker_finds_a_circle():
     assert circles({'a': {'b'}, 'b': {'a'}, 'c': {'a'}}) == [['a', 'b']]
     assert circles({'a': {'b'}, 'b': {'c'}, 'c': {'a'}}) == [['a', 'b', 'c']]
     edges = import_graph()
-    assert f'{PKG}.nodes.params_file' in edges[f'{PKG}.nodes.common']   # seen when lazy
+    assert f'{PKG}.schema.params_file' in edges[f'{PKG}.ros.node_runner']   # seen when lazy
 
 
 def test_no_import_circle():
@@ -92,11 +93,12 @@ def test_no_import_circle():
 
 
 def test_rclpy_free_layers_import_without_rclpy():
-    # In a fresh interpreter: every module of core/ and bridge/, and params_file, which
-    # the tools use without a ROS context. Nothing else may have loaded rclpy first.
+    # In a fresh interpreter: every module of core/, bridge/ and schema/ (the parameter
+    # specs and the parameter-file checker the tools use without a ROS context), and
+    # inputs. Nothing else may have loaded rclpy first.
     names = sorted(n for n in import_graph()
-                   if n.startswith((f'{PKG}.core', f'{PKG}.bridge'))) + \
-        [f'{PKG}.nodes.params_file', f'{PKG}.inputs']
+                   if n.startswith((f'{PKG}.core', f'{PKG}.bridge', f'{PKG}.schema'))) + \
+        [f'{PKG}.inputs']
     code = ('import importlib, sys\n'
             f'for n in {names!r}:\n'
             '    importlib.import_module(n)\n'
@@ -106,6 +108,7 @@ def test_rclpy_free_layers_import_without_rclpy():
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == '[]', r.stdout
     assert f'{PKG}.bridge.safety' in names and f'{PKG}.core.hysteresis' in names
+    assert f'{PKG}.schema.params_file' in names and f'{PKG}.schema.plant_simulator' in names
 
 
 def loose_modules():
@@ -159,3 +162,56 @@ def test_ros_arguments_are_stripped_as_rcl_reads_them():
     assert strip_ros_args(argv) == ['a', 'b', 'c']
     assert strip_ros_args(['a', '--', 'b']) == ['a', '--', 'b']
     assert strip_ros_args(['a', '--ros-args', '--log-level', 'debug']) == ['a']
+
+
+MAX_LINES = 600
+
+
+def test_no_module_over_600_lines():
+    # Issue 19: a module that grows past this has more than one job; split it.
+    long = {}
+    for top in (PKG, 'test'):
+        for folder, _, files in os.walk(os.path.join(ROOT, top)):
+            for f in files:
+                if f.endswith('.py'):
+                    path = os.path.join(folder, f)
+                    with open(path) as fh:
+                        n = sum(1 for _ in fh)
+                    if n > MAX_LINES:
+                        long[os.path.relpath(path, ROOT)] = n
+    assert long == {}, long
+
+
+def _node_module_shape(path):
+    """Return (names of the classes deriving from Node, other classes, top-level defs)."""
+    with open(path) as f:
+        tree = ast.parse(f.read())
+    nodes, others = [], []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.ClassDef):
+            bases = {b.id if isinstance(b, ast.Name) else getattr(b, 'attr', '')
+                     for b in n.bases}
+            (nodes if 'Node' in bases else others).append(n.name)
+    defs = {n.name: n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    return nodes, others, defs
+
+
+def test_each_node_module_holds_one_node_class_and_main():
+    # nodes/ is only nodes: one Node class and main() per executable, nothing else at its
+    # top level but constants; a module that must not import rclpy before main() decides
+    # (target_emulator's plain mode) may build its class in one factory function.
+    folder = os.path.join(ROOT, PKG, 'nodes')
+    seen = []
+    for f in sorted(os.listdir(folder)):
+        if not f.endswith('.py') or f == '__init__.py':
+            continue
+        nodes, others, defs = _node_module_shape(os.path.join(folder, f))
+        assert len(nodes) == 1 and not others, (f, nodes, others)
+        assert 'main' in defs and isinstance(defs['main'], ast.FunctionDef), f
+        rest = [name for name in defs if name not in ('main', nodes[0])]
+        for name in rest:
+            inner = [c.name for c in ast.walk(defs[name]) if isinstance(c, ast.ClassDef)]
+            assert inner == nodes, (f, name)
+        assert len(rest) <= 1, (f, rest)
+        seen.append(f)
+    assert 'plant_simulator.py' in seen and 'target_emulator.py' in seen

@@ -284,7 +284,7 @@ def test_hosts_tear_down_and_clean_a_crashed_runs_leftovers():
 
 
 def _has_watchdog():
-    from piezo_flapper_ros.nodes.plant_simulator import RUN_SPECS
+    from piezo_flapper_ros.schema.plant_simulator import RUN_SPECS
     return any(p.name == 'lockstep_watchdog_s' for p in RUN_SPECS)
 
 

@@ -1,4 +1,4 @@
-"""--params-file checking (nodes/params_file.py): a node refuses a bad file before it spins.
+"""--params-file checking (schema/params_file.py): a node refuses a bad file before it spins.
 
 Each bad file is given to a real node process; the process must exit with status 2
 and one line on stderr naming the file, the section and key, and what was expected.
@@ -16,8 +16,8 @@ from rclpy.context import Context
 
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.runner.graph import Client
-from piezo_flapper_ros.nodes import params_file as pf
-from piezo_flapper_ros.nodes.common import Param
+from piezo_flapper_ros.schema import params_file as pf
+from piezo_flapper_ros.schema.params import Param
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PI = '/pi_controller'
@@ -92,7 +92,7 @@ BAD = {
 
 def _specs(node):
     if node == 'plant_simulator':
-        from piezo_flapper_ros.nodes.plant_simulator import MODEL_SPECS, RUN_SPECS
+        from piezo_flapper_ros.schema.plant_simulator import MODEL_SPECS, RUN_SPECS
         return MODEL_SPECS + RUN_SPECS
     module = __import__(f'piezo_flapper_ros.nodes.{node}', fromlist=['SPECS'])
     return module.SPECS

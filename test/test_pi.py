@@ -217,7 +217,7 @@ def test_join_far_from_the_reference_ramps_back_without_a_step(ramp_s):
     # A controller restarted after the real-time watchdog drove the stack to 0 V, with
     # the sine's reference at 10 um (test_realtime.py's restart), at the 500 Hz gains.
     from piezo_flapper_ros.core.compensator import InverseBoucWen
-    from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+    from piezo_flapper_ros.schema.pi_controller import REALTIME_GAINS
     dt = 1.0 / 500.0
     g = REALTIME_GAINS[500.0]
     plant = Plant(PlantParams(strain_gauge_noise_m=0.0, laser_noise_m=0.0))

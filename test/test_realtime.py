@@ -27,9 +27,11 @@ from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.metrics import analyze_cycles
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
-from piezo_flapper_ros.nodes.common import (entry, joint_state, lockstep_publisher,
-                                            lockstep_subscription, RUN_TIME, stamp_to_ns)
-from piezo_flapper_ros.nodes.pi_controller import REALTIME_GAINS
+from piezo_flapper_ros.ros.messages import entry, joint_state
+from piezo_flapper_ros.ros.qos import lockstep_publisher, lockstep_subscription
+from piezo_flapper_ros.schema.run_time import RUN_TIME
+from piezo_flapper_ros.schema.timing import stamp_to_ns
+from piezo_flapper_ros.schema.pi_controller import REALTIME_GAINS
 from records import BySender, spin_until_quiet
 
 # Every test here measures the host's deadlines: none of the suite's own tests beside it.

@@ -17,9 +17,9 @@ from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.signals import make_reference
 from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
-from piezo_flapper_ros.nodes.common import (joint_state, lockstep_publisher,
-                                            lockstep_subscription)
-from piezo_flapper_ros.nodes.plant_simulator import MEASUREMENT_NAMES
+from piezo_flapper_ros.ros.messages import joint_state
+from piezo_flapper_ros.ros.qos import lockstep_publisher, lockstep_subscription
+from piezo_flapper_ros.schema.topics import MEASUREMENT_NAMES
 
 RATE = 10000.0
 F = 10.0
@@ -224,14 +224,14 @@ def _same(a, b):
 
 def _consistent(node, values):
     from piezo_flapper_ros.core.bouc_wen import BoucWenParams
-    from piezo_flapper_ros.nodes.pi_controller import gains_from
+    from piezo_flapper_ros.schema.pi_controller import gains_from
     if node == 'pi_controller':
         return not gains_from(values).problems()
     if node == 'bouc_wen_compensator':
         p = BoucWenParams(*(values[f'bouc_wen_{k}'] for k in 'ABCdn'))
         return not p.invertibility_problem() and values['v_min'] < values['v_max']
     if node == 'plant_simulator':
-        from piezo_flapper_ros.nodes.plant_simulator import plant_params_from
+        from piezo_flapper_ros.schema.plant_simulator import plant_params_from
         return not plant_params_from(values).problems()
     return True
 

@@ -32,9 +32,9 @@ def _script(body, timeout=60.0):
         import os, signal, threading, time
         import rclpy
         from rclpy.context import Context
-        from piezo_flapper_ros.nodes.common import make_executor
+        from piezo_flapper_ros.ros.node_runner import make_executor
         from rclpy.signals import SignalHandlerOptions
-        from piezo_flapper_ros.nodes.shutdown import ShutdownSignals
+        from piezo_flapper_ros.ros.shutdown import ShutdownSignals
         signals = ShutdownSignals()
         ctx = Context()
         rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)

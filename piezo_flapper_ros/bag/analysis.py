@@ -41,7 +41,8 @@ from ..core import thesis
 from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V
 from ..core.metrics import (bandwidth_3db_hz, CycleAnalyzer, frequency_response, inner_mean,
                             phase_crossing_hz, phase_deg, resonance_hz, spec_check, step_info)
-from ..runner.run_time import RUN_TIME, run_origin_ns
+from ..schema.run_time import RUN_TIME, run_origin_ns
+from ..schema.topics import ANALYSIS_FIGURES, ESTIMATE_ENTRIES
 from .pairing import Decimator, SamplePairer
 from .reader import BagError, decode_joint_state, joint_state_entry, joint_state_stamp_ns
 from .recorder import jsonable
@@ -51,15 +52,13 @@ from .settings import (AnalysisError, chirp_band, CYCLE_KINDS, parameter_event_v
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
 PARAMETER_EVENT = 'rcl_interfaces/msg/ParameterEvent'
-# The figures of the online `analysis` topic (nodes/hysteresis_analyzer.FIGURES).
-ONLINE_FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
-                  'max_tracking_error', 'rms_tracking_error', 'peak_to_peak',
-                  'hysteresis_thesis_percent')
+# The figures of the online `analysis` topic.
+ONLINE_FIGURES = ANALYSIS_FIGURES
 # Issue 10 (beyond the thesis): the plant's last status keys, as numbers in the report,
 # and the adaptive compensator's estimate names (bouc_wen_compensator's
 # `compensator_estimate`).
 PLANT_STATUS_NUMBERS = ('handovers', 'handover_max_step_v', 'drive_f_hz', 'rate_f_eq_hz')
-ESTIMATE_NAMES = ('A', 'B', 'C', 'd')
+ESTIMATE_NAMES = tuple(n.removeprefix('bouc_wen_') for n in ESTIMATE_ENTRIES)
 MAX_LOOP_CYCLES = 10          # loops drawn (the first cycles)
 LOOP_POINTS = 2000            # points per drawn loop
 TIME_POINTS = 20000           # points per time-series curve

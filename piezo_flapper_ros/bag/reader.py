@@ -395,7 +395,7 @@ def decode_joint_state(raw):
 
 
 def joint_state_entry(names, values, name):
-    """values[index of name] as float, nan when absent or the arrays disagree (nodes.common)."""
+    """values[index of name] as float, nan when absent or the arrays disagree."""
     try:
         i = names.index(name)
     except ValueError:

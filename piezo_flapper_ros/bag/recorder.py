@@ -37,17 +37,14 @@ from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 from rosbags.typesys import get_typestore, Stores
 
 from .. import __version__
+from ..schema.recorder import (DEFAULT_CHUNK_BYTES, DEFAULT_DEPTH,
+                               DEFAULT_TOPICS, STORAGE_NAMES)
 
 RUN_INFO_TOPIC = '/run_info'
 RUN_INFO_TYPE = 'std_msgs/msg/String'
 RUN_INFO_KEY = 'piezo_flapper_ros.run_info'
 # Everything a run publishes (relative names resolve in the recording node's namespace).
-DEFAULT_TOPICS = ('measurement', 'reference', 'feedforward', 'drive', 'analysis',
-                  'diagnostics', 'compensator_estimate', '/clock', '/parameter_events',
-                  '/rosout')
-STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
-DEFAULT_CHUNK_BYTES = 64 * 1024
-DEFAULT_DEPTH = 0               # 0: keep all (reliable topics are then lossless)
+STORAGES = {name: getattr(StoragePlugin, name.upper()) for name in STORAGE_NAMES}
 
 _TYPESTORE = None
 
@@ -170,7 +167,7 @@ def snapshot_parameters(source, node_names=(), timeout=5.0, skip_missing=False):
 
 
 def _spin_node_until(node, predicate, timeout):
-    from ..nodes.common import make_executor
+    from ..ros.node_runner import make_executor
     executor = make_executor(node.context)
     executor.add_node(node)
     try:

@@ -8,18 +8,18 @@ defaults; Settings.sources says which was used. No rclpy here.
 from dataclasses import dataclass, field
 import math
 
-from ..core import thesis
+from ..schema.hysteresis_analyzer import SPECS as ANALYZER_SPECS
 from .recorder import jsonable
 
 CYCLE_KINDS = ('sine', 'triangle', 'ramp')
 KINDS = CYCLE_KINDS + ('step', 'chirp')
 INPUTS = ('reference', 'drive', 'piezo_voltage')
 OUTPUTS = ('laser', 'strain_gauge')
-# The hysteresis_analyzer node's defaults (nodes/hysteresis_analyzer.SPECS; a test keeps
-# them equal), repeated so the offline analysis runs without rclpy.
-DEFAULT_INPUT = 'reference'
-DEFAULT_OUTPUT = 'laser'
-DEFAULT_SAMPLE_RATE_HZ = thesis.LASER_RATE_HZ
+# The hysteresis_analyzer node's defaults (schema/hysteresis_analyzer.py).
+_ONLINE = {p.name: p.default for p in ANALYZER_SPECS}
+DEFAULT_INPUT = _ONLINE['input_signal']
+DEFAULT_OUTPUT = _ONLINE['output_signal']
+DEFAULT_SAMPLE_RATE_HZ = _ONLINE['sample_rate_hz']
 
 
 class AnalysisError(Exception):

@@ -31,7 +31,7 @@ def node_sets(path, nodes=()):
     Raises params_file.ParamsFileError (one line) for a file rcl would refuse, a file
     without values, or a wildcard section when no --node is given.
     """
-    from ..nodes.params_file import applies, load, ParamsFileError
+    from ..schema.params_file import applies, load, ParamsFileError
     sections = load(path)
     if not any(sections.values()):
         raise ParamsFileError(f'parameter file {path}: no parameter values')
@@ -65,7 +65,7 @@ def main(argv=None):
     ap.add_argument('--timeout', type=float, default=10.0,
                     help='how long each node has to answer, s')
     args = ap.parse_args(argv)
-    from ..nodes.params_file import ParamsFileError
+    from ..schema.params_file import ParamsFileError
     try:
         sets = node_sets(args.file, args.node)
     except ParamsFileError as e:

@@ -2,7 +2,7 @@
 
 The stroke is tens of um and the amplifier's output -20...+150 V (Section 3.6), so a
 value past these bounds is not data and is never passed on. One home for the nodes'
-input guards (nodes/common.py), the bridge's drive check and the offline analysis.
+input guards (ros/guards.py), the bridge's drive check and the offline analysis.
 """
 
 MAX_DISPLACEMENT_M = 1e-3

@@ -14,48 +14,26 @@ are the same doubles; docs/performance.md).
 import math
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from .common import (entry, InputGuard, joint_state, lockstep_subscription, MAX_DISPLACEMENT_M,
-                     MAX_VOLTAGE_V, ns_to_stamp, Param, ParameterSet, run_node, run_origin_ns,
-                     stamp_to_ns)
-from ..core import thesis
+from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V
 from ..core.metrics import CycleAnalyzer
+from ..ros.diagnostics import OK, status_array, WARN
+from ..ros.guards import InputGuard
 from ..ros.joint_state import decoding
-
-FIGURES = ('cycle', 'hysteresis_percent', 'hysteresis_input_axis_percent',
-           'max_tracking_error', 'rms_tracking_error', 'peak_to_peak',
-           'hysteresis_thesis_percent')
+from ..ros.messages import entry, joint_state, run_origin_ns
+from ..ros.node_runner import run_node
+from ..ros.parameters import ParameterSet
+from ..ros.qos import lockstep_subscription
+from ..schema.hysteresis_analyzer import SPECS
+from ..schema.timing import stamp_to_ns
+from ..schema.topics import ANALYSIS, ANALYSIS_FIGURES as FIGURES, DIAGNOSTICS, DRIVE, \
+    MEASUREMENT, REFERENCE
 
 # A measurement waits this long (in stamps: a second of samples) for its input.
 UNPAIRED_WAIT_NS = 1_000_000_000
-
-SPECS = [
-    Param('period_s', 1.0, 'Reference period: one analysis per period', 's',
-          'Table 16: 1/f', min=1e-5, max=1e6, read_only=True),
-    Param('start_s', 0.0, "Plant time cycle 0 starts at (the reference_generator's start_s)",
-          's', '', min=0.0, max=1e5, read_only=True),
-    Param('input_signal', 'reference', 'Input axis of the loop', '', 'Section 4.3',
-          choices=('reference', 'drive', 'piezo_voltage'), read_only=True),
-    Param('output_signal', 'laser', 'Output axis of the loop', '',
-          'Section 4.3: the laser on the flapper', choices=('laser', 'strain_gauge'),
-          read_only=True),
-    Param('sample_rate_hz', thesis.LASER_RATE_HZ, 'Analyse the samples on this grid only (0: '
-          'every step): the laser is sampled and held at its own rate', 'Hz',
-          'Section 1.4: laser at 1000 Hz for the position tests', min=0.0, max=1e6,
-          read_only=True),
-    Param('hysteresis_limit_percent', thesis.SPEC_HYSTERESIS_PERCENT, 'Hysteresis limit',
-          '%', 'Table 5: < 3 %', min=0.0, max=100.0),
-    Param('tracking_limit_m', 0.0, 'Max tracking error limit (0: not checked)', 'm', '',
-          min=0.0, max=1e-3),
-    Param('stroke_limit_m', 2.0 * thesis.SPEC_STROKE_M, 'Largest peak-to-peak stroke allowed',
-          'm', 'Table 5: +-15 um', min=0.0, max=1e-3),
-    Param('warn_period_s', 5.0, 'Log a cycle over a limit at most this often, wall time, with '
-          'the count since the last line (0: never; the WARN status goes on `diagnostics` '
-          'for every such cycle either way)', 's', '', min=0.0, max=3600.0),
-]
 
 
 class HysteresisAnalyzer(Node):
@@ -76,12 +54,12 @@ class HysteresisAnalyzer(Node):
         self.over_limit = 0         # cycles over a limit not logged yet
         self.last_warn = -math.inf
         self.guard = InputGuard(self)
-        self.pub = self.create_publisher(JointState, 'analysis', 10)
-        self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
-        for topic, on in (('measurement', self._on_measurement),
-                          ('reference', self._on_reference),
-                          ('drive', self._on_drive)):
-            if topic != 'drive' or self.params['input_signal'] == 'drive':
+        self.pub = self.create_publisher(JointState, ANALYSIS, 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS, 10)
+        for topic, on in ((MEASUREMENT, self._on_measurement),
+                          (REFERENCE, self._on_reference),
+                          (DRIVE, self._on_drive)):
+            if topic != DRIVE or self.params['input_signal'] == 'drive':
                 lockstep_subscription(self, JointState, topic,
                                       decoding(on, self.guard.reject), raw=True)
 
@@ -171,14 +149,10 @@ class HysteresisAnalyzer(Node):
         if res.peak_to_peak > self.params['stroke_limit_m']:
             problems.append(f'stroke {res.peak_to_peak * 1e6:.2f} um > '
                             f'{self.params["stroke_limit_m"] * 1e6:.2f} um')
-        arr = DiagnosticArray()
-        ns_to_stamp(arr.header.stamp, t_ns)
-        st = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id='analysis')
-        st.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
-        st.message = '; '.join(problems) or f'cycle {res.index} within limits'
-        st.values = [KeyValue(key=k, value=repr(float(v))) for k, v in zip(FIGURES, values)]
-        arr.status = [st]
-        self.diag_pub.publish(arr)
+        self.diag_pub.publish(status_array(
+            t_ns, self.get_fully_qualified_name(), WARN if problems else OK,
+            '; '.join(problems) or f'cycle {res.index} within limits',
+            [(k, repr(float(v))) for k, v in zip(FIGURES, values)], 'analysis'))
         if problems:
             self._warn(res.index, problems)
 

@@ -14,77 +14,15 @@ import json
 import os
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
-from .common import Param, ParameterSet, run_node
-from ..bag.recorder import (BagRecorder, DEFAULT_CHUNK_BYTES, DEFAULT_DEPTH, DEFAULT_TOPICS,
-                            RecorderError, snapshot_parameters, STORAGES)
-
-GRAPH_NODES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator',
-               'pi_controller', 'hysteresis_analyzer')
-
-SPECS = [
-    Param('topics', list(DEFAULT_TOPICS), 'Topics to record; relative names resolve in this '
-          "node's namespace", read_only=True),
-    Param('output', '', "Bag directory to create ('': rosbag2_<date>-<time> in the working "
-          'directory); an existing path is refused', read_only=True),
-    Param('storage', 'mcap', 'rosbag2 storage plugin', choices=tuple(STORAGES),
-          read_only=True),
-    Param('wait_for_topics_s', 10.0, 'How long to wait for every topic to appear', 's',
-          min=0.0, max=3600.0, read_only=True),
-    Param('chunk_bytes', DEFAULT_CHUNK_BYTES, 'MCAP: close and flush a chunk at this size '
-          '(what a SIGKILL can lose at most)', 'bytes', min=1024, max=2**30, read_only=True),
-    Param('flush_period_s', 0.5, 'Also flush this often (MCAP: close the chunk; sqlite3: '
-          'commit); 0: by size only', 's', min=0.0, max=3600.0, read_only=True),
-    Param('depth', DEFAULT_DEPTH, 'Subscription queue depth (0: keep all, lossless for '
-          'reliable topics)', '', min=0, max=1000000, read_only=True),
-    Param('snapshot', True, 'Store the parameters of snapshot_nodes in run_info at start',
-          read_only=True),
-    Param('snapshot_nodes', list(GRAPH_NODES), 'Nodes whose parameters are stored; relative '
-          "names resolve in this node's namespace", read_only=True),
-    Param('snapshot_timeout_s', 5.0, 'How long to wait for the nodes to answer, in all', 's',
-          min=0.0, max=600.0, read_only=True),
-    Param('run_info', '{}', 'JSON object stored as run_info (scenario, analysis settings)',
-          read_only=True),
-    Param('status_period_s', 0.5, 'Publish ~/status this often, wall time (0: never)', 's',
-          min=0.0, max=3600.0, read_only=True),
-]
-
-
-def _validate(values):
-    try:
-        info = json.loads(values['run_info'])
-    except ValueError as e:
-        return f'run_info is not JSON: {e}'
-    if not isinstance(info, dict):
-        return 'run_info must be a JSON object'
-    # Names from a parameter file are checked before anything subscribes or asks a node:
-    # rclpy would raise from deep inside create_subscription (issue 22).
-    from rclpy.exceptions import NameValidationException
-    from rclpy.validate_topic_name import validate_topic_name
-    for kind, names, check in (('topics', values['topics'], validate_topic_name),
-                               ('snapshot_nodes', values['snapshot_nodes'], _check_node)):
-        for name in names:
-            if not name and kind == 'snapshot_nodes':
-                continue    # skipped, as the recorder does
-            try:
-                check(name)
-            except NameValidationException as e:
-                return f'{kind}: {name!r} is not a valid name: {" ".join(str(e).split())}'
-    if '\0' in values['output']:
-        return 'output: a path may not hold a NUL character'
-    return ''
-
-
-def _check_node(name):
-    from rclpy.validate_namespace import validate_namespace
-    from rclpy.validate_node_name import validate_node_name
-    ns, _, base = name.rpartition('/')
-    if ns:
-        validate_namespace(ns)
-    validate_node_name(base)
+from ..bag.recorder import BagRecorder, RecorderError, snapshot_parameters
+from ..ros.diagnostics import OK, status_array, WARN
+from ..ros.node_runner import run_node
+from ..ros.parameters import ParameterSet
+from ..schema.recorder import SPECS
 
 
 class RecorderNode(Node):
@@ -92,7 +30,7 @@ class RecorderNode(Node):
     def __init__(self, **kwargs):
         self.recorder = None
         super().__init__('recorder', **kwargs)
-        self.params = ParameterSet(self, SPECS, _validate)
+        self.params = ParameterSet(self, SPECS, self._validate)
         p = self.params
         output = p['output'] or time.strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
         if os.path.lexists(output):
@@ -125,16 +63,11 @@ class RecorderNode(Node):
 
     def _publish_status(self):
         s = self.recorder.status()
-        st = DiagnosticStatus(name=self.get_fully_qualified_name(), hardware_id='recorder',
-                              level=DiagnosticStatus.OK if s['open'] else DiagnosticStatus.WARN,
-                              message=s['path'])
-        st.values = [KeyValue(key=k, value=str(s[k]))
-                     for k in ('written', 'flushed', 'flushes')]
-        st.values += [KeyValue(key=f'received {t}', value=str(n))
-                      for t, n in s['received'].items()]
-        arr = DiagnosticArray(status=[st])
-        arr.header.stamp = self.get_clock().now().to_msg()
-        self.status_pub.publish(arr)
+        values = [(k, s[k]) for k in ('written', 'flushed', 'flushes')]
+        values += [(f'received {t}', n) for t, n in s['received'].items()]
+        self.status_pub.publish(status_array(
+            self.get_clock().now().nanoseconds, self.get_fully_qualified_name(),
+            OK if s['open'] else WARN, s['path'], values, 'recorder'))
 
     def destroy_node(self):
         # Ctrl-C / SIGTERM end the spin; the bag is finished before the node goes.
@@ -147,6 +80,41 @@ class RecorderNode(Node):
                 f"(analyze {st['path']} --out {st['path']}_report)")
             self.recorder = None
         super().destroy_node()
+
+    @staticmethod
+    def _validate(values):
+        try:
+            info = json.loads(values['run_info'])
+        except ValueError as e:
+            return f'run_info is not JSON: {e}'
+        if not isinstance(info, dict):
+            return 'run_info must be a JSON object'
+        # Names from a parameter file are checked before anything subscribes or asks a node:
+        # rclpy would raise from deep inside create_subscription (issue 22).
+        from rclpy.exceptions import NameValidationException
+        from rclpy.validate_topic_name import validate_topic_name
+        for kind, names, check in (('topics', values['topics'], validate_topic_name),
+                                   ('snapshot_nodes', values['snapshot_nodes'],
+                                    RecorderNode._check_node)):
+            for name in names:
+                if not name and kind == 'snapshot_nodes':
+                    continue    # skipped, as the recorder does
+                try:
+                    check(name)
+                except NameValidationException as e:
+                    return f'{kind}: {name!r} is not a valid name: {" ".join(str(e).split())}'
+        if '\0' in values['output']:
+            return 'output: a path may not hold a NUL character'
+        return ''
+
+    @staticmethod
+    def _check_node(name):
+        from rclpy.validate_namespace import validate_namespace
+        from rclpy.validate_node_name import validate_node_name
+        ns, _, base = name.rpartition('/')
+        if ns:
+            validate_namespace(ns)
+        validate_node_name(base)
 
 
 def main(args=None):

@@ -160,7 +160,7 @@ def _reader(sample):
 
 
 def build(ns, names, position=(), effort=()):
-    """Return the Sample of a stamped JointState (as nodes.common.joint_state builds one)."""
+    """Return the Sample of a stamped JointState (as ros.messages.joint_state builds one)."""
     names = tuple(names)
     position = tuple(float(x) for x in position)
     effort = tuple(float(x) for x in effort)

@@ -24,7 +24,7 @@ import yaml
 
 from .. import config_path
 from ..executables import GRAPH_NODES, node_class
-from ..nodes.common import make_executor
+from ..ros.node_runner import make_executor
 from .children import die_with_parent
 
 # A service request unanswered this long is sent again, on the same client (Client.call).
@@ -66,7 +66,7 @@ def graph_parameters(node_params, rate_hz, time_mode='lockstep', listeners=1,
         out['reference_generator'].setdefault('min_subscribers', 3 + reference_listeners)
     # The bound on stamps ahead of the plant (docs/faults.md) must clear the reference
     # lookahead and the plant's /clock period: at a slow rate 2 steps exceed its 10 ms.
-    from ..nodes.common import STAMP_LEAD_S
+    from ..schema.timing import STAMP_LEAD_S
     ahead = (int(out['reference_generator'].get('lookahead_steps', 2)) + 2) / float(rate_hz)
     ahead += float(out['plant_simulator'].get('clock_period_s', 1e-3))
     for name in ('reference_generator', 'bouc_wen_compensator', 'pi_controller'):
@@ -421,7 +421,7 @@ class Collector:
     def __init__(self, client, namespace='', topics=('measurement',), end_ns=None,
                  raw=False):
         from sensor_msgs.msg import JointState
-        from ..nodes.common import lockstep_subscription
+        from ..ros.qos import lockstep_subscription
         self._messages = {t: [] for t in topics}
         self._raw = {t: [] for t in topics} if raw else None
         self.last_stamp_ns = -1

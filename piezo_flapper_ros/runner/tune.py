@@ -16,7 +16,7 @@ def load_model(path):
     neutral (plant.MODEL_TERMS), since an identified model has none beyond its fit.
     Without a file: the thesis's model (plant.thesis_model()).
     """
-    from ..nodes.plant_simulator import plant_params_from
+    from ..schema.plant_simulator import plant_params_from
     if path is None:
         return thesis_model()
     nodes = read_parameter_file(path)

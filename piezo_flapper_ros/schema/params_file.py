@@ -25,6 +25,8 @@ import re
 
 import yaml
 
+from .params import check_value, kind, Param
+
 # rcl_yaml_param_parser's spellings (parse.c); any other case is a string.
 _TRUE = {'y', 'Y', 'yes', 'Yes', 'YES', 'true', 'True', 'TRUE', 'on', 'On', 'ON'}
 _FALSE = {'n', 'N', 'no', 'No', 'NO', 'false', 'False', 'FALSE', 'off', 'Off', 'OFF'}
@@ -41,7 +43,6 @@ _YAML_SPECIAL = {'.nan': math.nan, '.NaN': math.nan, '.NAN': math.nan,
 _INT64 = 2**63
 # Declared by rclpy's Node itself on every node, before any ParameterSet.
 BUILTIN_PARAMETERS = {'use_sim_time': False, 'start_type_description_service': True}
-REL_TOL = 1e-6      # rclpy Node.PARAM_REL_TOL: range edges are inclusive within it
 
 
 class ParamsFileError(ValueError):
@@ -184,7 +185,7 @@ def _walk_params(path, section, mapping, prefix, entries):
             if not isinstance(item, yaml.ScalarNode):
                 _fail(path, item, f'[{section}] {name}: expected a list of plain values')
             items.append(rcl_scalar(item))
-        kinds = {_kind(v) for v in items}
+        kinds = {kind(v) for v in items}
         if len(kinds) > 1:
             _fail(path, value, f'[{section}] {name}: expected a list of one type, got '
                   + ', '.join(sorted(kinds)))
@@ -229,54 +230,6 @@ def ros_args_files(argv):
     return files
 
 
-def _kind(value):
-    if isinstance(value, bool):
-        return 'bool'
-    if isinstance(value, int):
-        return 'integer'
-    if isinstance(value, float):
-        return 'double'
-    if isinstance(value, str):
-        return 'string'
-    if isinstance(value, list):
-        inner = {_kind(v) for v in value}
-        return (inner.pop() if len(inner) == 1 else 'empty') + ' list'
-    return type(value).__name__
-
-
-def _a(kind):
-    return ('an ' if kind[0] in 'aeiou' else 'a ') + kind
-
-
-def _num(x):
-    return f'{x:g}' if isinstance(x, float) else str(x)
-
-
-def check_value(spec, value):
-    """Return what is wrong with `value` for the Param `spec` ('' when nothing is)."""
-    want = _kind(spec.default)
-    got = _kind(value)
-    if got != want:
-        hint = ' (write 1.0, not 1)' if want == 'double' and got == 'integer' else ''
-        return f'expected {_a(want)}{hint}, got {got} {value!r}'
-    if isinstance(value, float) and not math.isfinite(value):
-        return f'expected a finite double, got {value!r}'
-    if spec.choices and value not in spec.choices:
-        return f'expected one of {", ".join(map(str, spec.choices))}, got {value!r}'
-    if want in ('integer', 'double') and (spec.min is not None or spec.max is not None):
-        lo = spec.min if spec.min is not None else -math.inf
-        hi = spec.max if spec.max is not None else math.inf
-
-        def close(edge):
-            return math.isfinite(edge) and math.isclose(value, edge, rel_tol=REL_TOL)
-
-        inside = lo <= value <= hi if want == 'integer' else (
-            lo < value < hi or close(lo) or close(hi))
-        if not inside:
-            return f'expected {_a(want)} in [{_num(lo)}, {_num(hi)}], got {value!r}'
-    return ''
-
-
 def _unknown(entry, fq_name, known):
     close = difflib.get_close_matches(entry.name, sorted(known), n=1)
     hint = f" (did you mean '{close[0]}'?)" if close else ''
@@ -288,7 +241,8 @@ class Check:
     """The parameter files of one node process, loaded and then checked at construction.
 
     Check(argv) loads every --params-file (raising ParamsFileError); each ParameterSet
-    given it (common.ParameterSet's `check`, run_node's CheckedContext) calls check_specs
+    given it (ros/parameters.ParameterSet's `check`, the CheckedContext of
+    ros/node_runner.run_node) calls check_specs
     before it declares its specs (rclpy would raise on a wrong type or range with no word
     of the file), and check.finish(node) then refuses keys the node never declared.
     """
@@ -318,16 +272,12 @@ class Check:
         known = set(self.specs) | set(BUILTIN_PARAMETERS) | set(declared)
         problems = [_unknown(e, fq_name, known) for e in self.entries(fq_name)
                     if e.name not in known]
+        # rclpy's own parameters, as Params of their defaults' types.
         builtin = [f'{e.where()}: {p}' for e in self.entries(fq_name)
                    if e.name in BUILTIN_PARAMETERS and e.name not in self.specs
-                   for p in [check_value(_Builtin(BUILTIN_PARAMETERS[e.name]), e.value)] if p]
+                   for p in [check_value(Param(e.name, BUILTIN_PARAMETERS[e.name], ''),
+                                         e.value)] if p]
         _raise_first(fq_name, problems + builtin)
-
-
-class _Builtin:
-    # Enough of a Param for check_value: rclpy's own bool parameters.
-    def __init__(self, default):
-        self.default, self.choices, self.min, self.max = default, (), None, None
 
 
 def _raise_first(fq_name, problems):
