@@ -19,7 +19,7 @@ from piezo_flapper_ros.ros.guards import StampBuffer
 from piezo_flapper_ros.ros.messages import joint_state
 from piezo_flapper_ros.schema.timing import (MAX_FUTURE_NS, STAMP_DRIFT, STAMP_HORIZON_S,
                                              STAMP_LEAD_S)
-from piezo_flapper_ros.ros.joint_state import decode
+from piezo_flapper_ros.schema.cdr import decode
 
 DT_NS = 100_000             # 10 kHz lockstep step
 LEAD_NS = int(STAMP_LEAD_S * 1e9)

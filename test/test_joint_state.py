@@ -11,7 +11,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 
 from piezo_flapper_ros.ros.messages import joint_state
-from piezo_flapper_ros.ros.joint_state import build, clock_cdr, decode, decoding
+from piezo_flapper_ros.ros.joint_state import decoding
+from piezo_flapper_ros.schema.cdr import build, clock_cdr, decode
 
 # Shapes the loop publishes (measurement, reference, feedforward, drive), an empty one,
 # and values whose bits a conversion could change (nan, -0.0, the smallest subnormal).

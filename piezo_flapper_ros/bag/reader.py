@@ -11,13 +11,13 @@ open_bag(path) returns a Bag around rosbags' AnyReader:
 - anything else raises BagError with a one-line reason.
 
 Bag.run_info() is the JSON object the recorder stored (the /run_info message, else the
-custom_data key). decode_joint_state reads sensor_msgs/JointState CDR without building a
-message object (the offline analysis reads millions of them).
+custom_data key). decode_joint_state (schema/cdr.py, the nodes' codec) reads
+sensor_msgs/JointState CDR without building a message object (the offline analysis
+reads millions of them).
 """
 
 from io import BytesIO
 import json
-import math
 from pathlib import Path
 import sqlite3
 import struct
@@ -26,6 +26,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2.storage_mcap import McapReader, read_sized, read_string
 import yaml
 
+from ..schema.cdr import (decode_joint_state, encode_joint_state,  # noqa: F401 - bag users'
+                          joint_state_entry)
+from ..schema.cdr import stamp_ns as joint_state_stamp_ns  # noqa: F401 - the same
 from .recorder import RUN_INFO_KEY, RUN_INFO_TOPIC
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
@@ -338,97 +341,3 @@ def repair_in_place(path):
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return f'{note}; repaired in place: {n} messages, {storage.name} closed, metadata.yaml written'
-
-
-# ---------------------------------------------------------------- JointState fast path
-
-_STAMP = struct.Struct('<iI').unpack_from
-_U32 = struct.Struct('<I').unpack_from
-_DOUBLES = {}
-
-
-def joint_state_stamp_ns(raw):
-    """Header stamp (ns) of a little-endian JointState CDR buffer."""
-    sec, nsec = _STAMP(raw, 4)
-    return sec * 1_000_000_000 + nsec
-
-
-def decode_joint_state(raw):
-    """Return (stamp ns, names, position, effort) of a sensor_msgs/JointState CDR buffer.
-
-    Little-endian CDR only (what every rmw on x86/ARM writes); returns None for
-    big-endian data, which the caller then decodes with rosbags. Offsets follow XCDR1:
-    each primitive aligned to its size from the start of the payload (after the 4-byte
-    encapsulation header).
-    """
-    if raw[1] != 1:
-        return None
-    sec, nsec = _STAMP(raw, 4)
-    p = 8
-    (n,) = _U32(raw, 4 + p)
-    p += 4 + n                      # frame_id
-    p = (p + 3) & ~3
-    (count,) = _U32(raw, 4 + p)
-    p += 4
-    names = []
-    for _ in range(count):
-        p = (p + 3) & ~3
-        (n,) = _U32(raw, 4 + p)
-        p += 4
-        names.append(bytes(raw[4 + p:4 + p + n - 1]).decode())
-        p += n
-    arrays = []
-    for _ in range(3):             # position, velocity, effort
-        p = (p + 3) & ~3
-        (count,) = _U32(raw, 4 + p)
-        p += 4
-        if count:
-            p = (p + 7) & ~7
-            fmt = _DOUBLES.get(count)
-            if fmt is None:
-                fmt = _DOUBLES[count] = struct.Struct(f'<{count}d').unpack_from
-            arrays.append(fmt(raw, 4 + p))
-            p += 8 * count
-        else:
-            arrays.append(())
-    return sec * 1_000_000_000 + nsec, names, arrays[0], arrays[2]
-
-
-def joint_state_entry(names, values, name):
-    """values[index of name] as float, nan when absent or the arrays disagree."""
-    try:
-        i = names.index(name)
-    except ValueError:
-        return math.nan
-    if len(values) != len(names):
-        return math.nan
-    return float(values[i])
-
-
-def encode_joint_state(stamp_ns, names, position=(), effort=(), velocity=(), frame_id=''):
-    """Little-endian CDR of a sensor_msgs/JointState (the inverse of decode_joint_state)."""
-    out = bytearray(b'\x00\x01\x00\x00')
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-
-    def pad(n):
-        out.extend(b'\x00' * ((-(len(out) - 4)) % n))
-
-    def string(text):
-        data = text.encode() + b'\x00'
-        pad(4)
-        out.extend(struct.pack('<I', len(data)))
-        out.extend(data)
-
-    out.extend(struct.pack('<iI', sec, nsec))
-    string(frame_id)
-    pad(4)
-    out.extend(struct.pack('<I', len(names)))
-    for name in names:
-        string(name)
-    for values in (position, velocity, effort):
-        pad(4)
-        out.extend(struct.pack('<I', len(values)))
-        if len(values):
-            pad(8)
-            out.extend(struct.pack(f'<{len(values)}d', *values))
-    return bytes(out)

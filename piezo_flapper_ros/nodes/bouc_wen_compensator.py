@@ -31,11 +31,12 @@ from ..core.adaptive import DriveAdaptiveInverse
 from ..core.compensator import InverseBoucWen, ReferencePreview
 from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V
 from ..ros.guards import InputGuard, StampBound
-from ..ros.joint_state import build, decoding
+from ..ros.joint_state import decoding
 from ..ros.messages import entry, joint_state
 from ..ros.node_runner import run_node
 from ..ros.parameters import ParameterSet
 from ..ros.qos import lockstep_publisher, lockstep_subscription
+from ..schema.cdr import build
 from ..schema.bouc_wen_compensator import (adaptive_settings, BW_NAMES, compensator_params,
                                            SETTING_NAMES, SPECS)
 from ..schema.timing import stamp_to_ns

@@ -36,7 +36,6 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 
-from ..bag.reader import decode_joint_state, encode_joint_state, joint_state_entry
 from ..bridge import protocol as P
 from ..bridge.daqmx import DaqmxLink
 from ..bridge.keys import load_key
@@ -48,6 +47,7 @@ from ..ros.diagnostics import ERROR, OK, status_array, WARN
 from ..ros.node_runner import run_node
 from ..ros.parameters import ParameterSet
 from ..ros.qos import LOCKSTEP_QOS, lockstep_publisher
+from ..schema.cdr import decode_joint_state, encode_joint_state, joint_state_entry
 from ..schema.hardware_bridge import SPECS
 from ..schema.timing import stamp_to_ns
 from ..schema.topics import BRIDGE_MEASUREMENT_NAMES, DIAGNOSTICS, DRIVE, MEASUREMENT

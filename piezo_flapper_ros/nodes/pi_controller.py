@@ -15,11 +15,12 @@ from sensor_msgs.msg import JointState
 from ..core.limits import MAX_DISPLACEMENT_M, MAX_VOLTAGE_V
 from ..core.loop import LoopController, StampedLoop
 from ..ros.guards import InputGuard, StampBound, StampBuffer
-from ..ros.joint_state import build, decoding
+from ..ros.joint_state import decoding
 from ..ros.messages import entry
 from ..ros.node_runner import run_node
 from ..ros.parameters import ParameterSet
 from ..ros.qos import lockstep_publisher, lockstep_subscription
+from ..schema.cdr import build
 from ..schema.pi_controller import FEEDFORWARD_MODES, gains_from, REACH_M, REACH_V, SPECS
 from ..schema.timing import default_rate_hz, stamp_to_ns
 from ..schema.topics import DRIVE, FEEDFORWARD, MEASUREMENT, REFERENCE

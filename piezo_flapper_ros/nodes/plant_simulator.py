@@ -24,12 +24,12 @@ from sensor_msgs.msg import JointState
 from ..core.limits import MAX_VOLTAGE_V
 from ..core.plant import Plant
 from ..ros.diagnostics import ERROR, OK, status_array
-from ..ros.joint_state import build
 from ..ros.messages import entry, joint_state
 from ..ros.node_runner import run_node
 from ..ros.parameters import ParameterSet
 from ..ros.plant_steppers import LockstepStepper, RealtimeStepper
 from ..ros.qos import lockstep_publisher
+from ..schema.cdr import build
 from ..schema.plant_simulator import (changes_plant, control_rate, MODEL_SPECS,
                                       plant_params_from, RUN_SPECS)
 from ..schema.topics import (APPLIED_DRIVE, APPLIED_NAMES, DIAGNOSTICS, MEASUREMENT,

@@ -21,11 +21,12 @@ from sensor_msgs.msg import JointState
 
 from ..core.limits import MAX_DISPLACEMENT_M
 from ..ros.guards import InputGuard, StampBound
-from ..ros.joint_state import build, decoding
+from ..ros.joint_state import decoding
 from ..ros.messages import entry, run_origin_ns
 from ..ros.node_runner import run_node
 from ..ros.parameters import ParameterSet
 from ..ros.qos import lockstep_publisher, lockstep_subscription
+from ..schema.cdr import build
 from ..schema.reference_generator import reach_problem, reference_from, SPECS
 from ..schema.timing import default_rate_hz, stamp_to_ns
 from ..schema.topics import MEASUREMENT, REFERENCE

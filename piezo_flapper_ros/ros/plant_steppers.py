@@ -17,10 +17,11 @@ from rclpy.timer import TimerInfo
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
+from ..schema.cdr import clock_cdr
 from ..schema.timing import stamp_to_ns
 from ..schema.topics import CLOCK, DRIVE
 from .guards import shared_clock
-from .joint_state import clock_cdr, decoding
+from .joint_state import decoding
 from .qos import lockstep_subscription
 
 # Lockstep: look for a second publisher on the clock topic this often (wall time, s).

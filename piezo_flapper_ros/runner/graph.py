@@ -428,7 +428,7 @@ class Collector:
         # A stamp past the run's end is nobody's real sample: it must not end the wait.
         self.end_ns = end_ns
         if raw:
-            from ..bag.reader import joint_state_stamp_ns
+            from ..schema.cdr import stamp_ns as joint_state_stamp_ns
             self._stamp_of = joint_state_stamp_ns
         on = self._on_raw if raw else self._on
         self.subscriptions = [

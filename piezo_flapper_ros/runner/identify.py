@@ -48,7 +48,7 @@ def _topic(bag, name, namespace):
 
 def _joint_states(bag, topic):
     """{stamp ns: (names, position, effort)} of a JointState topic, first copy per stamp."""
-    from ..bag.reader import decode_joint_state
+    from ..schema.cdr import decode_joint_state
     out = {}
     for _, msgtype, _, raw in bag.messages([topic]):
         m = decode_joint_state(raw)
