@@ -228,7 +228,8 @@ LONGEST_FIRST = ('test_thesis_core.py', 'test_campaign.py', 'test_identification
                  'test_robustness.py', 'test_tuning.py', 'test_shutdown.py',
                  'test_adaptive.py', 'test_drive_select.py')
 ALONE_LAST = ('test_bridge_adversarial.py', 'test_bridge_target_trust.py',
-              'test_hardware_bridge.py', 'test_hardware_bridge_faults.py', 'test_realtime.py')
+              'test_hardware_bridge.py', 'test_hardware_bridge_faults.py', 'test_realtime.py',
+              'test_lockstep_watchdog.py')
 
 
 def _file_rank(item):

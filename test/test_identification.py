@@ -20,6 +20,7 @@ from rosbags.typesys import get_typestore, Stores
 from piezo_flapper_ros.cli import identify as identify_cli
 from piezo_flapper_ros.runner import identify
 from piezo_flapper_ros.core import identification as ident
+from piezo_flapper_ros.core.dynamics_fit import fit_dynamics
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.bouc_wen import BoucWenParams, h_step, NAMED_SETS
 from piezo_flapper_ros.core.loop import simulate
@@ -336,7 +337,7 @@ def test_mode_damping_and_gain_from_a_chirp_and_a_step(tmp_path):
         rec = simulate(ref, 20000.0, mode='open_loop', plant_params=p)
         path = write_bag(tmp_path / ref.kind, rec)
         run = identify.load_run(path, sensor='strain_gauge')
-        fit = ident.fit_dynamics(run, P12, G)
+        fit = fit_dynamics(run, P12, G)
         # Section 3.7: 1645 Hz; damping 0.172 from Table 11 (docs/model.md). The mode test
         # of test_thesis_core allows 1.5 % and 10 %; here 1.5 % and 5 %.
         assert fit.mode_hz == pytest.approx(thesis.ASSEMBLY_MODE_HZ, rel=0.015), ref.kind
@@ -344,7 +345,7 @@ def test_mode_damping_and_gain_from_a_chirp_and_a_step(tmp_path):
         # Static gain against the Bouc-Wen stroke: 1 when the static model is right.
         assert fit.gain == pytest.approx(1.0, abs=0.01), ref.kind
         # Without the hysteresis model: m/V between the loop's smallest and largest slope.
-        lin = ident.fit_dynamics(run)
+        lin = fit_dynamics(run)
         assert G * P12.min_slope < lin.gain < G * P12.d, ref.kind
     out = tmp_path / 'p.yaml'
     rc = identify_cli.main([bag_of_table12(tmp_path), '--dynamics', str(tmp_path / 'chirp'),

@@ -16,7 +16,7 @@ import pytest
 from piezo_flapper_ros.cli import tune as tune_cli
 from piezo_flapper_ros.runner import identify
 from piezo_flapper_ros.core import identification as ident
-from piezo_flapper_ros.core import thesis, tuning
+from piezo_flapper_ros.core import linear_loop, thesis, tuning
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import step_info
 from piezo_flapper_ros.core.pi import PIGains
@@ -69,8 +69,8 @@ def test_linear_loop_is_the_small_signal_nonlinear_loop():
     amp = 0.1e-6
     rec = simulate(Step(amp, 0.0, 2e-3, 20e-3), RATE, mode='pi', plant_params=p, gains=gains)
     slope = p.bouc_wen.d - p.bouc_wen.A
-    phi, gam, c = tuning.discrete_plant(p, slope, RATE)
-    a = tuning.closed_loop_matrix((phi, gam, c), gains, RATE)
+    phi, gam, c = linear_loop.discrete_plant(p, slope, RATE)
+    a = linear_loop.closed_loop_matrix((phi, gam, c), gains, RATE)
     b = np.concatenate((gains.kp * gam, [gains.ki / RATE]))
     z = np.zeros(a.shape[0])
     y = []
@@ -87,7 +87,7 @@ def test_margins_of_an_integrator_with_a_delay():
     f = np.geomspace(1.0, 1e4, 20000)
     w = 2 * np.pi * f
     loop = k / (1j * w) * np.exp(-1j * w * tau)
-    gm, pm, f_gc, f_pc = tuning.margins(f, loop)
+    gm, pm, f_gc, f_pc = linear_loop.margins(f, loop)
     assert pm == pytest.approx(90.0 - math.degrees(k * tau), abs=0.01)
     assert f_gc == pytest.approx(k / (2 * np.pi), rel=1e-4)
     assert gm == pytest.approx(20 * math.log10(math.pi / (2 * tau * k)), abs=0.01)
@@ -96,7 +96,7 @@ def test_margins_of_an_integrator_with_a_delay():
 
 def test_operating_slopes_span_the_loop_of_the_design_stroke():
     bw = model_params().bouc_wen
-    lo, rest, hi = tuning.operating_slopes(model_params(), thesis.CLOSED_LOOP_STROKE_M)
+    lo, rest, hi = linear_loop.operating_slopes(model_params(), thesis.CLOSED_LOOP_STROKE_M)
     # At rest the slope is d − A (h = 0); over a 0-15 um loop it stays inside the
     # forward map's range [d − 2AB/(B+C), d] (notes/numerics.md) and spans both sides.
     assert rest == pytest.approx(bw.d - bw.A)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core import identification as ident
+from ..core.dynamics_fit import fit_dynamics
 from ..core.plant import PlantParams
 
 SENSORS = ('laser', 'strain_gauge')
@@ -274,9 +275,9 @@ def identify(hysteresis_runs, dynamics_runs=(), validation_runs=(), stroke_gain=
         report['validation'].append(q)
     dyn = None
     if dynamics_runs:
-        dyn = ident.fit_dynamics(dynamics_runs[0], fit.params, g)
+        dyn = fit_dynamics(dynamics_runs[0], fit.params, g)
         report['dynamics'] = dyn.summary()
-        report['dynamics']['linear_static_gain_m_per_v'] = ident.fit_dynamics(
+        report['dynamics']['linear_static_gain_m_per_v'] = fit_dynamics(
             dynamics_runs[0]).gain
     per = []
     if per_frequency:
