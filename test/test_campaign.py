@@ -141,7 +141,7 @@ def test_every_scenario_file_is_valid_and_says_what_it_reproduces():
      "nodes.pi_controller: unknown parameter 'kq'"),
     ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\n'
      'nodes: {pi_controller: {kp: fast}}\nanalysis: {kind: cycles}\n',
-     'nodes.pi_controller.kp: expected float'),
+     "nodes.pi_controller.kp: expected a double, got string 'fast'"),
     ('name: x\nreproduces: y\ndescription: z\ncontrol_rate_hz: 1000.0\n'
      'nodes: {plant_simulator: {amplifier_mode: magic}}\nanalysis: {kind: cycles}\n',
      'expected one of voltage, charge'),

@@ -12,7 +12,7 @@ import yaml
 from piezo_flapper_ros.cli import load_params
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.runner.graph import Client, Graph, graph_parameters
-from piezo_flapper_ros.runner.identify import node_key
+from piezo_flapper_ros.schema.params_file import node_key
 
 BW = thesis.BW_TABLE12
 NODE = '/bouc_wen_compensator'

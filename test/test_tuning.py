@@ -15,6 +15,7 @@ import pytest
 
 from piezo_flapper_ros.cli import tune as tune_cli
 from piezo_flapper_ros.runner import identify
+from piezo_flapper_ros.schema import params_file
 from piezo_flapper_ros.core import identification as ident
 from piezo_flapper_ros.core import linear_loop, thesis, tuning
 from piezo_flapper_ros.core.loop import simulate
@@ -184,7 +185,7 @@ def _model_file(tmp_path):
     fit = ident.fit_bouc_wen([ident.Run(rec.t, rec.v_piezo, rec.laser)],
                              model_params().stroke_gain)
     path = tmp_path / 'params.yaml'
-    identify.write_parameter_file(path, identify.parameter_data(fit))
+    params_file.write(path, identify.parameter_data(fit))
     return path
 
 

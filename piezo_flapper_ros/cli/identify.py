@@ -23,7 +23,8 @@ from ..core.plant import PlantParams
 from ..executables import strip_ros_args
 from ..runner.identify import (DYNAMIC_KINDS, identify, IdentifyError, json_safe, load_run,
                                parameter_comment, parameter_data, per_frequency_path,
-                               report_lines, SENSORS, write_parameter_file)
+                               report_lines, SENSORS)
+from ..schema.params_file import write as write_parameter_file
 
 EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 

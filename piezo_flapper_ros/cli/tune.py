@@ -21,7 +21,8 @@ import sys
 from ..core import thesis
 from ..core import tuning
 from ..executables import strip_ros_args
-from ..runner.identify import IdentifyError, json_safe, write_parameter_file
+from ..runner.identify import IdentifyError, json_safe
+from ..schema.params_file import write as write_parameter_file
 from ..runner.tune import gains_data, load_model, report_lines
 
 EXIT_OK, EXIT_INFEASIBLE, EXIT_BAD_INPUT = 0, 1, 2

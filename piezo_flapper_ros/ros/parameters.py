@@ -13,6 +13,8 @@ import math
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 
+from ..schema.params import check_value
+
 
 def descriptor(spec):
     """Return the ParameterDescriptor of a schema Param (description with unit and source)."""
@@ -82,16 +84,12 @@ class ParameterSet:
             return SetParametersResult(successful=True)
         merged = dict(self.values)
         for p in mine:
-            spec = self.specs[p.name]
-            value = p.value
-            if isinstance(value, float) and not math.isfinite(value):
-                return SetParametersResult(successful=False,
-                                           reason=f'{p.name}: value must be finite')
-            if spec.choices and value not in spec.choices:
-                allowed = ', '.join(map(str, spec.choices))
-                return SetParametersResult(
-                    successful=False, reason=f'{p.name}: {value!r} is not one of {allowed}')
-            merged[p.name] = value
+            # rclpy has checked the type and range against the descriptor already; the
+            # schema's checker adds what a descriptor cannot say (finite, choices).
+            problem = check_value(self.specs[p.name], p.value)
+            if problem:
+                return SetParametersResult(successful=False, reason=f'{p.name}: {problem}')
+            merged[p.name] = p.value
         problem = self._validate(merged) if self._validate else ''
         if problem:
             return SetParametersResult(successful=False, reason=problem)

@@ -12,6 +12,8 @@ import numpy as np
 from ..core import identification as ident
 from ..core.dynamics_fit import fit_dynamics
 from ..core.plant import PlantParams
+from ..schema import params_file
+from ..schema.params_file import node_key
 
 SENSORS = ('laser', 'strain_gauge')
 DYNAMIC_KINDS = ('chirp', 'step')
@@ -124,19 +126,6 @@ def load_run(path, sensor='laser', sensor_rate_hz=None, namespace='', label=None
 
 # ------------------------------------------------------------- parameter files
 
-def node_key(node, namespace=''):
-    """Return the file key of a node: '/<namespace>/<node>' ('/**' for any namespace).
-
-    rcl matches '/**/<node>' for --params-file in any namespace, but `ros2 param load`
-    (rclpy's parameter_dict_from_yaml_file) matches only the node's own full name or a
-    bare '/**': the default, the node's own name, serves both.
-    """
-    ns = namespace.strip().rstrip('/')
-    if ns and not ns.startswith('/'):
-        ns = '/' + ns
-    return f'{ns}/{node}'
-
-
 def parameter_data(fit, dynamics=None, lever=None, namespace=''):
     """Return the parameter file as a dict: the plant and (if invertible) compensator.
 
@@ -160,30 +149,16 @@ def parameter_data(fit, dynamics=None, lever=None, namespace=''):
     return out
 
 
-def write_parameter_file(path, data, comment=''):
-    """Write a node-keyed ROS 2 parameter file, with `comment` lines on top."""
-    import yaml
-    text = ''.join(f'# {line}\n' if line else '#\n' for line in comment.splitlines())
-    text += yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
-    Path(path).write_text(text)
-
-
 def read_parameter_file(path):
-    """Return {node name: {parameter: value}} of a parameter file (namespaces dropped)."""
-    from ..inputs import InputError, load_yaml
+    """Return {node name: {parameter: value}} of a parameter file (schema/params_file.py).
+
+    Values typed as rcl types them (`bouc_wen_A: 2e-7` is a double); IdentifyError (one
+    line) for a file rcl would refuse.
+    """
     try:
-        data = load_yaml(path, 'parameter file')
-    except InputError as e:
+        return params_file.node_values(path)
+    except params_file.ParamsFileError as e:
         raise IdentifyError(str(e)) from None
-    if not isinstance(data, dict):
-        raise IdentifyError(f'{path}: not a ROS 2 parameter file (top level is not a map)')
-    out = {}
-    for key, body in data.items():
-        values = (body or {}).get('ros__parameters') if isinstance(body, dict) else None
-        if not isinstance(values, dict):
-            raise IdentifyError(f'{path}: {key}: no ros__parameters map')
-        out[str(key).split('/')[-1]] = dict(values)
-    return out
 
 
 # ------------------------------------------------------------------------ report

@@ -43,9 +43,10 @@ import os
 
 
 from ..core.bouc_wen import NAMED_SETS
+from ..executables import GRAPH_NODES
+from ..schema.params import check_value
 
-NODE_NAMES = ('plant_simulator', 'reference_generator', 'bouc_wen_compensator',
-              'pi_controller', 'hysteresis_analyzer')
+NODE_NAMES = tuple(GRAPH_NODES)
 ANALYSIS_KINDS = ('cycles', 'step', 'chirp')
 CHECK_KEYS = {'metric', 'max', 'min', 'source', 'profile'}
 PROFILES = ('thesis', 'tuned')
@@ -142,7 +143,7 @@ def _type_ok(value, kind):
 
 
 def _node_specs():
-    from ..executables import GRAPH_NODES, node_specs
+    from ..executables import node_specs
     return {name: node_specs(name) for name in GRAPH_NODES}
 
 
@@ -155,26 +156,9 @@ def _check_node_params(where, node, values, specs):
         if spec is None:
             raise ScenarioError(f'{where}: nodes.{node}: unknown parameter {key!r} '
                                 f'(expected one of {", ".join(sorted(by_name))})')
-        d = spec.default
-        if isinstance(d, bool):
-            ok = isinstance(value, bool)
-        elif isinstance(d, int):
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif isinstance(d, float):
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        else:
-            ok = isinstance(value, str)
-        if not ok:
-            raise ScenarioError(f'{where}: nodes.{node}.{key}: expected '
-                                f'{type(d).__name__}, got {value!r}')
-        if spec.choices and value not in spec.choices:
-            raise ScenarioError(f'{where}: nodes.{node}.{key}: expected one of '
-                                f'{", ".join(map(str, spec.choices))}, got {value!r}')
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            if (spec.min is not None and value < spec.min) or \
-                    (spec.max is not None and value > spec.max):
-                raise ScenarioError(f'{where}: nodes.{node}.{key}: {value!r} outside '
-                                    f'[{spec.min}, {spec.max}]')
+        problem = check_value(spec, value, int_for_double=True)
+        if problem:
+            raise ScenarioError(f'{where}: nodes.{node}.{key}: {problem}')
 
 
 def load(path):

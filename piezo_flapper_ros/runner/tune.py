@@ -6,7 +6,8 @@ The tune tool (cli/tune.py) is its command line.
 import math
 
 from ..core.plant import MODEL_TERMS, thesis_model
-from .identify import IdentifyError, node_key, read_parameter_file
+from ..schema.params_file import node_key
+from .identify import IdentifyError, read_parameter_file
 
 
 def load_model(path):

@@ -1,8 +1,9 @@
 """One parameter's definition (Param) and the one check of a value against it.
 
 A Param holds what a node declares (default, description, unit, source, range, choices,
-read_only); ros/parameters.py makes its ParameterDescriptor. check_value is how a
-parameter file's values are judged (rcl's types: a double is not an integer).
+read_only); ros/parameters.py makes its ParameterDescriptor. check_value is how every
+value is judged: a parameter file's (rcl's types: a double is not an integer), a
+scenario's and a live set's.
 """
 
 from dataclasses import dataclass
@@ -50,10 +51,16 @@ def _num(x):
     return f'{x:g}' if isinstance(x, float) else str(x)
 
 
-def check_value(spec, value):
-    """Return what is wrong with `value` for the Param `spec` ('' when nothing is)."""
+def check_value(spec, value, int_for_double=False):
+    """Return what is wrong with `value` for the Param `spec` ('' when nothing is).
+
+    The one check of a value, for parameter files (rcl's types), scenario files
+    (int_for_double: a scenario's 10 is a number for a double) and parameter sets.
+    """
     want = kind(spec.default)
     got = kind(value)
+    if int_for_double and want == 'double' and got == 'integer':
+        got = 'double'
     if got != want:
         hint = ' (write 1.0, not 1)' if want == 'double' and got == 'integer' else ''
         return f'expected {_a(want)}{hint}, got {got} {value!r}'

@@ -284,3 +284,39 @@ def _raise_first(fq_name, problems):
     if problems:
         more = f' (+{len(problems) - 1} more)' if len(problems) > 1 else ''
         raise ParamsFileError(f'{fq_name}: {problems[0]}{more}')
+
+
+# ------------------------------------------------------------ reading and writing
+
+def node_values(path):
+    """Return {node name: {parameter: value}} of a parameter file, typed as rcl types them.
+
+    Section names lose their namespace ('/act1/plant_simulator', '/**/plant_simulator':
+    'plant_simulator'); raises ParamsFileError for a file rcl would refuse.
+    """
+    out = {}
+    for section, entries in load(path).items():
+        out.setdefault(section.rsplit('/', 1)[-1], {}).update(
+            (e.name, e.value) for e in entries)
+    return out
+
+
+def write(path, data, comment=''):
+    """Write a node-keyed ROS 2 parameter file, with `comment` lines on top."""
+    from pathlib import Path
+    text = ''.join(f'# {line}\n' if line else '#\n' for line in comment.splitlines())
+    text += yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
+    Path(path).write_text(text)
+
+
+def node_key(node, namespace=''):
+    """Return the file key of a node: '/<namespace>/<node>' ('/**' for any namespace).
+
+    rcl matches '/**/<node>' for --params-file in any namespace, but `ros2 param load`
+    (rclpy's parameter_dict_from_yaml_file) matches only the node's own full name or a
+    bare '/**': the default, the node's own name, serves both.
+    """
+    ns = namespace.strip().rstrip('/')
+    if ns and not ns.startswith('/'):
+        ns = '/' + ns
+    return f'{ns}/{node}'
