@@ -44,7 +44,7 @@ from ..core.metrics import (bandwidth_3db_hz, CycleAnalyzer, frequency_response,
 from ..schema.run_time import RUN_TIME, run_origin_ns
 from ..schema.topics import ANALYSIS_FIGURES, ESTIMATE_ENTRIES
 from .pairing import Decimator, SamplePairer
-from .reader import BagError, decode_joint_state, joint_state_entry, joint_state_stamp_ns
+from .reader import BagError, joint_state_entry, joint_state_stamp_ns, read_joint_state
 from .recorder import jsonable
 from .settings import (AnalysisError, chirp_band, CYCLE_KINDS, parameter_event_values,
                        resolve_settings)
@@ -257,7 +257,7 @@ def _run_origin_ns(bag, msgtype, raw, t_ns, sim_time):
 
 
 def _decode(bag, msgtype, raw):
-    return decode_joint_state(raw) or _slow_decode(bag, raw, msgtype)
+    return read_joint_state(bag, raw, msgtype)
 
 
 def _feed(bag, settings, run, pairer, role, t_ns, msgtype, raw):
@@ -282,12 +282,6 @@ def _feed(bag, settings, run, pairer, role, t_ns, msgtype, raw):
         pairer.reference(t_ns, pos, eff)
     else:
         pairer.drive(t_ns, joint_state_entry(names, effort, 'drive'))
-
-
-def _slow_decode(bag, raw, msgtype):
-    m = bag.deserialize(raw, msgtype)
-    return (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, list(m.name),
-            tuple(m.position), tuple(m.effort))
 
 
 def _figure(values):

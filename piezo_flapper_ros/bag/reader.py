@@ -29,6 +29,7 @@ import yaml
 from ..schema.cdr import (decode_joint_state, encode_joint_state,  # noqa: F401 - bag users'
                           joint_state_entry)
 from ..schema.cdr import stamp_ns as joint_state_stamp_ns  # noqa: F401 - the same
+from ..schema.timing import stamp_to_ns
 from .recorder import RUN_INFO_KEY, RUN_INFO_TOPIC
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
@@ -341,3 +342,16 @@ def repair_in_place(path):
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return f'{note}; repaired in place: {n} messages, {storage.name} closed, metadata.yaml written'
+
+
+def read_joint_state(bag, raw, msgtype):
+    """Return (stamp ns, names, position, effort) of a bag's JointState message.
+
+    Little-endian CDR through the package's codec (schema/cdr.py), anything else through
+    rosbags' deserialisation.
+    """
+    fast = decode_joint_state(raw)
+    if fast is not None:
+        return fast
+    m = bag.deserialize(raw, msgtype)
+    return (stamp_to_ns(m.header.stamp), list(m.name), tuple(m.position), tuple(m.effort))

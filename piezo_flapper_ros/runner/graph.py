@@ -25,6 +25,7 @@ import yaml
 from .. import config_path
 from ..executables import GRAPH_NODES, node_class
 from ..ros.node_runner import make_executor
+from ..schema.timing import stamp_to_ns
 from .children import die_with_parent
 
 # A service request unanswered this long is sent again, on the same client (Client.call).
@@ -455,8 +456,7 @@ class Collector:
     def _on(self, topic, msg):
         self._messages[topic].append(msg)
         if topic == 'measurement':
-            s = msg.header.stamp
-            self._saw(s.sec * 1_000_000_000 + s.nanosec)
+            self._saw(stamp_to_ns(msg.header.stamp))
 
     def _on_raw(self, topic, data):
         self._raw[topic].append(data)

@@ -51,14 +51,10 @@ def _topic(bag, name, namespace):
 
 def _joint_states(bag, topic):
     """{stamp ns: (names, position, effort)} of a JointState topic, first copy per stamp."""
-    from ..schema.cdr import decode_joint_state
+    from ..bag.reader import read_joint_state
     out = {}
     for _, msgtype, _, raw in bag.messages([topic]):
-        m = decode_joint_state(raw)
-        if m is None:
-            msg = bag.deserialize(raw, msgtype)
-            stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-            m = (stamp, list(msg.name), tuple(msg.position), tuple(msg.effort))
+        m = read_joint_state(bag, raw, msgtype)
         out.setdefault(m[0], m[1:])
     return out
 
