@@ -22,7 +22,7 @@
     tracking_time_constant: 0.0
     # Nominal step rate, sets the first step dt (0: the plant's default, 10 kHz in simulated time, 1 kHz in real time) [Hz]; plant_simulator.control_rate; read-only
     control_rate_hz: 0.0
-    # Real time at 1 kHz: use kp 1.0e6 and ki 1.5e9 instead (pi_controller.REALTIME_GAINS, docs/performance.md)
+    # Real time at 1 kHz: use kp 1.0e6 and ki 1.5e9 instead (schema/pi_controller.py REALTIME_GAINS, docs/performance.md)
     # Real time: a measurement older than this on arrival (node clock minus the time it was published) is skipped unanswered: the plant refuses a drive that late as stale (plant_simulator's and hardware_bridge's command_timeout_s), and a controller answering a backlog in order never catches up (0: answer every sample; simulated time: never skipped) [s]; plant_simulator.command_timeout_s
     max_sample_age_s: 0.05
     # A joining controller (join_held_voltage) takes its reference from the displacement measured at the join to the true one over this time, so a restart after a watchdog fault comes back along a ramp, not with a step response (0: at once) [s]; docs/faults.md

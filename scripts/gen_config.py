@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write config/<node>.yaml from the nodes' parameter specs.
+"""Write config/<node>.yaml from the nodes' parameter specs (schema/<node>.py).
 
 The files are what a `--params-file` user starts from, so they must say what the code
 declares: test/test_config_files.py fails when a file differs from this script's output.
@@ -12,7 +12,8 @@ import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# node -> (module, spec lists, header lines after the first, notes keyed by parameter).
+# node -> (schema module, spec lists, header lines after the first, notes keyed by
+# parameter).
 # A note is a comment line written above that parameter's own line.
 NODES = {
     'bouc_wen_compensator': ('bouc_wen_compensator', ('SPECS',), (), {}),
@@ -23,7 +24,7 @@ NODES = {
     'hysteresis_analyzer': ('hysteresis_analyzer', ('SPECS',), (), {}),
     'pi_controller': ('pi_controller', ('SPECS',), (), {
         'max_sample_age_s': 'Real time at 1 kHz: use kp 1.0e6 and ki 1.5e9 instead '
-                            '(pi_controller.REALTIME_GAINS, docs/performance.md)',
+                            '(schema/pi_controller.py REALTIME_GAINS, docs/performance.md)',
     }),
     'plant_simulator': ('plant_simulator', ('MODEL_SPECS', 'RUN_SPECS'), (
         'bouc_wen_* is the bare APA (Table 12); the assembly terms below are what the flapper'
@@ -63,7 +64,7 @@ def _comment(spec):
 def render(node):
     """Return the text of config/<node>.yaml."""
     module_name, lists, header, notes = NODES[node]
-    module = importlib.import_module(f'piezo_flapper_ros.nodes.{module_name}')
+    module = importlib.import_module(f'piezo_flapper_ros.schema.{module_name}')
     specs = [s for name in lists for s in getattr(module, name)]
     lines = [f'# Parameters of {node} with the thesis defaults (Temeltürk 2018). SI units.']
     lines += [f'# {h}' for h in header]
