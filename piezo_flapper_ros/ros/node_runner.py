@@ -10,8 +10,7 @@ def make_executor(context=None):
     timers; docs/performance.md). single: rclpy's SingleThreadedExecutor, kept for
     comparison. events: rclpy.experimental.EventsExecutor, topic-only benchmarks: with
     rclpy 9.1.2 a node it spins does not answer its parameter services. Never
-    MultiThreadedExecutor: it stalls on this kind of machine
-    (shared/notes/rclpy-performance.md).
+    MultiThreadedExecutor: it stalls on this kind of machine (docs/performance.md).
     """
     import os
     choice = os.environ.get('PFR_EXECUTOR', 'lean')
@@ -88,11 +87,9 @@ def run_node(node_cls, args=None):
         text = str(e) if isinstance(e, ParamsFileError) else f'{node_cls.__name__}: {e}'
         print(' '.join(text.split()), file=sys.stderr)
         if not spinning:
-            # Refused before it ever ran: leave now, status 2 for certain. rclpy's
-            # teardown of a node (or half a node) built a moment earlier crashed the
-            # process with SIGSEGV inside Node.destroy_node in 1 of 300 refused starts
-            # on a loaded host (measured; once in CI, status -11 instead of 2). Nothing
-            # ran, so nothing is lost; peers drop the participant at its lease's end.
+            # Refused before it ever ran: leave now, status 2 for certain; rclpy's
+            # teardown of a half-built node can crash (docs/faults.md, "A bad
+            # --params-file").
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(2)
