@@ -102,7 +102,19 @@ def test_subset_runs_identification_then_both_profiles_in_both_modes(campaigns, 
         step = {c['metric']: c for c in runs['section44_step_tuned']['checks']}
         assert step['rise_time_s']['measured'] < 2e-3
         assert step['settling_time_s']['measured'] < 5e-3
-        assert os.path.isfile(os.path.join(d, 'campaign.md'))
+        # The side-by-side table: one row per scenario figure, each profile's run in its
+        # column with the figure the run list gives it, and the scenario's account.
+        rows = {(r['scenario'], r['metric']): r for r in s['side_by_side']}
+        row = rows[('table16_10hz_pi_comp', 'hysteresis_percent')]
+        assert row['thesis'] == 2.0 and 'play' in row['differences']
+        assert [c['run'] for c in row['thesis_profile']] == ['table16_10hz_pi_comp_thesis']
+        assert row['thesis_profile'][0]['ours'] == th['figures'][0]['ours']
+        assert row['tuned_profile'][0]['ours'] == hys['ours']
+        assert rows[('section44_step', 'rise_time_s')]['tuned_profile'][0]['passed']
+        with open(os.path.join(d, 'campaign.md')) as f:
+            md = f.read()
+        assert '| scenario | figure | thesis | thesis profile | tuned profile | why they ' \
+            'differ |' in md
         assert os.path.isdir(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'bag'))
         assert os.path.isfile(os.path.join(d, 'table16_10hz_pi_comp_tuned', 'loops.png'))
 
@@ -122,6 +134,8 @@ def test_every_scenario_file_is_valid_and_says_what_it_reproduces():
     for path in sorted(os.listdir(SCENARIOS)):
         sc = scn.load(os.path.join(SCENARIOS, path))
         assert sc.reproduces and sc.description and sc.thesis, path
+        # Why its figures are not the thesis's, for the side-by-side table (issue 18).
+        assert len(sc.differences) > 20, path
         assert sc.name == path[:-len('.yaml')]
         experiment.prepare(sc)       # the reference builds, durations are known
         names.add(sc.name)

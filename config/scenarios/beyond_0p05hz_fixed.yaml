@@ -12,6 +12,10 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   12 Bouc-Wen feedforward (Fig. 41). At 0.05 Hz the run is 60 s long: it runs at 1 kHz with the 1 kHz
   gains (pi_controller.REALTIME_GAINS[1000]: kp 1e6, ki 1.5e9), 3 cycles (one inner). The check is what
   the thesis measured with this setup (Table 16 test 2) and Table 5.'
+differences: >-
+  issue 10's claim, not a thesis figure: the adaptive compensator is judged at the
+  strain gauge (<= 1 %), the laser against Table 5, the play after the gauge being
+  beyond any loop closed on it (docs/campaign.md)
 thesis:
   hysteresis_percent: 1.0
 profiles: [tuned]

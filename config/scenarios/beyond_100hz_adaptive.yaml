@@ -16,6 +16,10 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   20 cycles, so the adaptive estimate has cycles to converge. The analysis has no way to skip the first
   cycles: the inner mean leaves out only the first and the last, so the converging cycles count in it.
   Issue 10''s claim: below 1 % hysteresis.'
+differences: >-
+  issue 10's claim, not a thesis figure: the adaptive compensator is judged at the
+  strain gauge (<= 1 %), the laser against Table 5, the play after the gauge being
+  beyond any loop closed on it (docs/campaign.md)
 thesis:
   hysteresis_percent: 1.8
 profiles: [tuned]

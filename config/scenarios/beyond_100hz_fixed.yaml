@@ -19,6 +19,10 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   and the last, so the converging cycles count in it. The thesis never ran this setup at 100 Hz (Table
   17: charge amplifier, open loop, 1.8 %). The check documents that the fixed voltage-drive setup misses
   Table 5''s 3 % here (core figure ~4 %), the gap issue 10 addresses.'
+differences: >-
+  issue 10's claim, not a thesis figure: the adaptive compensator is judged at the
+  strain gauge (<= 1 %), the laser against Table 5, the play after the gauge being
+  beyond any loop closed on it (docs/campaign.md)
 thesis:
   hysteresis_percent: 1.8
 profiles: [tuned]

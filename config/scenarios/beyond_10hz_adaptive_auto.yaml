@@ -10,6 +10,10 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   16''s reference), 5 cycles at 10 Hz, PI + the adaptive compensator (one control period of preview) + amplifier_mode auto (voltage drive
   below, charge drive above a 10 Hz crossover of the drive frequency, bumpless hand-over; core/drive_select.py).
   Issue 10''s claim: below 1 % hysteresis.'
+differences: >-
+  issue 10's claim, not a thesis figure: the adaptive compensator is judged at the
+  strain gauge (<= 1 %), the laser against Table 5, the play after the gauge being
+  beyond any loop closed on it (docs/campaign.md)
 thesis:
   hysteresis_percent: 2.0
 profiles: [tuned]

@@ -10,6 +10,10 @@ description: 'Issue 10, beyond the thesis. Rate-dependent plant (Bouc-Wen A foll
   16''s reference), 5 cycles at 10 Hz, the thesis''s own setup: voltage amplifier, PI + the fixed Table
   12 Bouc-Wen feedforward (Fig. 41). The check is what the thesis measured with this setup (Table 16
   test 6) and Table 5.'
+differences: >-
+  issue 10's claim, not a thesis figure: the adaptive compensator is judged at the
+  strain gauge (<= 1 %), the laser against Table 5, the play after the gauge being
+  beyond any loop closed on it (docs/campaign.md)
 thesis:
   hysteresis_percent: 2.0
 profiles: [tuned]

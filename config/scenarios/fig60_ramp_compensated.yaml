@@ -11,6 +11,9 @@ description: 'The same ramp with the inverse Bouc-Wen feedforward alone: the ref
   it into the drive. The thesis cut the hysteresis from 12.6 % to 5.26 %; the compensator holds the
   bare-APA set identify fitted (issue 18), the plant is the assembly, so it leaves a loop of its
   own, as the thesis''s did. Three cycles, the inner one analysed.'
+differences: >-
+  the compensator is identify's fit to the bare APA (as Table 12 was made), which
+  under-compensates the wider mounted loop; the flapper's play is beyond it
 thesis:
   hysteresis_percent: 5.26
 control_rate_hz: 1000.0

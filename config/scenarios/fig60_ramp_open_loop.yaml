@@ -9,6 +9,9 @@ description: 'The ramp of Fig. 59: 2.5 V -> 0 -> 2.5 V at the amplifier input (5
   after the gain of 20), 10 s each way, straight to the plant. The thesis measured 12.6 % hysteresis
   on the flapper. Three cycles: the first starts with the jump from 0 V at rest to the ramp''s 50
   V start, so the inner (second) cycle is the one analysed.'
+differences: >-
+  the mounted assembly's Bouc-Wen (A x 1.6, B x 0.44 on Table 12's bare-APA fit,
+  docs/model.md section 9), read like Fig. 59 on a loop that has not settled
 thesis:
   hysteresis_percent: 12.6
 control_rate_hz: 1000.0

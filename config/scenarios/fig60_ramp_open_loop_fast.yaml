@@ -11,6 +11,9 @@ description: 'The ramp of Fig. 59: 2.5 V -> 0 -> 2.5 V at the amplifier input (5
   on the flapper. Three cycles: the first starts with the jump from 0 V at rest to the ramp''s 50
   V start, so the inner (second) cycle is the one analysed. Fast variant: 1 s legs instead of 10
   s (the model is rate independent at this speed), for the quick campaign.'
+differences: >-
+  as fig60_ramp_open_loop: the mounted assembly's Bouc-Wen, read on a loop not yet
+  settled; 1 s legs instead of 10 s (Bouc-Wen is rate independent)
 thesis:
   hysteresis_percent: 12.6
 control_rate_hz: 1000.0

@@ -16,6 +16,9 @@ description: 'The mounted APA + flapper assembly driven open loop with the 0-150
   that Table 12 was fitted on (Section 3.4.5), the laser at the nozzle point. The campaign fits the
   tuned profile''s compensator to this bag with identify (design stroke gain); the thesis profile
   keeps the bare-APA fit.'
+differences: >-
+  the mounted assembly's wider loop (A x 1.6), which the thesis never measured open
+  loop at 0-150 V; the fit becomes the tuned profile's compensator
 thesis:
   hysteresis_percent: 13.84
 identifies: true

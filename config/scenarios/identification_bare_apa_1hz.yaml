@@ -11,6 +11,9 @@ reproduces: Section 3.4.5 / Table 12 identification run (bare APA, 1 Hz triangle
 description: 'The bare APA (flapper not mounted) driven open loop with a 0-150 V triangle at 1 Hz,
   the test Table 12 was fitted on. The campaign fits the thesis profile''s compensator to this
   bag with identify (stroke gain 1), so no compensator holds the plant''s own parameters.'
+differences: >-
+  the bare APA of Table 12 (the thesis measured 13.84 % on it, Table 15's 1 Hz
+  triangle); the fit becomes the thesis profile's compensator
 thesis:
   hysteresis_percent: 13.84
 identifies: true

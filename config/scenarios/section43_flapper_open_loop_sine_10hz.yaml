@@ -11,6 +11,8 @@ description: "Section 4.3's open-loop position test on the flapper mechanism: a 
   loop. The thesis ran 0.1-10 Hz and gives no figure, only that the stroke stays within the allowed
   one; this run checks that (Table 5, +-15 um) and reports the hysteresis on the laser and on
   the gauge (the mounted assembly: docs/model.md section 9)."
+differences: >-
+  no thesis figure; the stroke stays within Table 5's +-15 um on the mounted stack
 thesis:
   # No measured figure: only that the stroke stays within the allowed one (Table 5: +-15 um).
   peak_to_peak_m: 3.0e-05

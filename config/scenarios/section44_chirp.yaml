@@ -9,6 +9,9 @@ description: 'The thesis''s chirp: 0.1-100 Hz in 100 s, closed loop, 1 um around
   saw the magnitude still above -3 dB at 100 Hz. A 2 kHz loop (tuned profile: tune''s 2 kHz gains,
   scenario.TUNED_GAINS) keeps the 100 s run affordable; the bandwidth check is the thesis''s (> 100 Hz) since the
   sweep stops there.'
+differences: >-
+  thesis profile: the thesis's PI has the lower small-signal bandwidth on the mounted
+  stack; tuned: Table 7's > 150 Hz
 thesis:
   bandwidth_3db_hz: 100.0
 profiles: [thesis, tuned]

@@ -9,6 +9,9 @@ description: 'A short closed-loop sweep, 1-300 Hz in 2 s at 1 um around 7.5 um, 
   at 10 kHz, laser at the loop rate: the quick stand-in for the thesis''s 100 s 0.1-100 Hz chirp
   (section44_chirp). Table 7 asks > 150 Hz at -3 dB or 90 deg; the thesis saw the magnitude still
   above -3 dB at 100 Hz.'
+differences: >-
+  thesis profile: the thesis's PI has the lower small-signal bandwidth on the mounted
+  stack; tuned: Table 7's > 150 Hz
 thesis:
   bandwidth_3db_hz: 100.0
 profiles: [thesis, tuned]

@@ -9,6 +9,10 @@ description: Closed-loop step of 10 um at the flapper at t = 2 ms, PI on the str
   loop. The thesis measured a 1.15 ms rise time; Table 7 asks rise < 2 ms, settling < 5 ms to 1 %,
   overshoot < 10 %, undershoot < 1 %. The laser runs at the loop rate here so the step is resolved
   (a 1 kHz laser would quantise the rise time to 1 ms).
+differences: >-
+  the thesis's step used another controller (K_p 250 V/um); on the thesis's PI the
+  mounted stack's smaller slope after the reversal (d - A) slows the rise; tuned meets
+  Table 7
 thesis:
   rise_time_s: 0.00115
 profiles: [thesis, tuned]

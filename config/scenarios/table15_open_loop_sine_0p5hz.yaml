@@ -11,6 +11,10 @@ description: Open loop, a sine of 0-150 V at the piezo at 0.5 Hz, the APA free o
   13.83 % hysteresis for this one; all of Table 15 lies in 10.26-14.97 %. We run the single Table
   12 model and expect to land in that band. 3 cycles (the inner one is analysed) keep the slow runs
   short.
+differences: >-
+  one Bouc-Wen set (Table 12) at every frequency, so no Table 15 trend: the thesis
+  fitted a set per frequency (docs/model.md section 9); model error on one set,
+  Section 4.2
 thesis:
   hysteresis_percent: 13.83
   # Section 4.2: max |model - measured| per 80 um of full stroke (Figs. 48-56).

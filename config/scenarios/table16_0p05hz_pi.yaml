@@ -9,6 +9,9 @@ description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 0.05 Hz, PI 
   The thesis measured 1.3 % hysteresis (inner cycles averaged, Section 4.3); ours must be at or below
   it. At 0.05 Hz the run is 100 s long: it runs at 1 kHz (tuned profile: tune''s 1 kHz gains, scenario.TUNED_GAINS;
   still a loop far faster than 0.05 Hz).'
+differences: >-
+  the flapper's play after the strain gauge, worn by the loop's jitter, is the floor
+  at 0.05 Hz
 thesis:
   hysteresis_percent: 1.3
 profiles: [thesis, tuned]

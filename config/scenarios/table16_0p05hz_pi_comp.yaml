@@ -9,6 +9,9 @@ description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 0.05 Hz, PI 
   feedforward (Fig. 41), voltage amplifier. The thesis measured 1.0 % hysteresis (inner cycles averaged,
   Section 4.3); ours must be at or below it. At 0.05 Hz the run is 100 s long: it runs at 1 kHz
   (tuned profile: tune''s 1 kHz gains, scenario.TUNED_GAINS; still far faster than 0.05 Hz).'
+differences: >-
+  as table16_0p05hz_pi: the play is the floor; the compensator adds nothing the PI
+  does not do at 0.05 Hz
 thesis:
   hysteresis_percent: 1.0
 profiles: [thesis, tuned]

@@ -9,6 +9,9 @@ description: 'Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI al
   The thesis measured 7.0 % hysteresis (inner cycles averaged, Section 4.3); ours must be at or below
   it. PI alone at 10 Hz is not held to Table 5''s 3 %: the thesis measured 7 % there itself, the
   loop''s phase lag at 10 Hz, which is what the compensator removes.'
+differences: >-
+  the integral's residual (the loop's lag and the stack loop it leaves); tuned on the
+  mounted assembly's identified model, ki 6.64e9 against the thesis's 5e9
 thesis:
   hysteresis_percent: 7.0
 profiles: [thesis, tuned]

@@ -7,6 +7,10 @@ reproduces: Table 16 test 6, Fig. 65
 description: Closed loop, 0-15 um sine at the flapper, 5 cycles at 10 Hz, PI with the Bouc-Wen feedforward
   (Fig. 41), voltage amplifier. The thesis measured 2.0 % hysteresis (inner cycles averaged, Section
   4.3); ours must be at or below it.
+differences: >-
+  thesis profile: the bare-APA compensator's residual on the mounted stack plus the
+  play; tuned: the assembly's identified compensator leaves 0.38 % at the gauge, the
+  rest is the play (1.07 %)
 thesis:
   hysteresis_percent: 2.0
 profiles: [thesis, tuned]

@@ -7,6 +7,8 @@ reproduces: Table 16 test 3, Fig. 64
 description: Closed loop, 0-15 um sine at the flapper, 5 cycles at 1 Hz, PI alone, voltage amplifier.
   The thesis measured 1.7 % hysteresis (inner cycles averaged, Section 4.3); ours must be at or below
   it. Run at 5 kHz, where the default gains still meet Table 7 (docs/model.md).
+differences: >-
+  the play plus the PI's residual of the mounted stack's loop
 thesis:
   hysteresis_percent: 1.7
 profiles: [thesis, tuned]

@@ -8,6 +8,8 @@ reproduces: Table 16 test 4, Fig. 64
 description: Closed loop, 0-15 um sine at the flapper, 5 cycles at 1 Hz, PI with the Bouc-Wen feedforward
   (Fig. 41), voltage amplifier. The thesis measured 1.5 % hysteresis (inner cycles averaged, Section
   4.3); ours must be at or below it. Run at 5 kHz, where the default gains still meet Table 7 (docs/model.md).
+differences: >-
+  the compensator takes part of the stack loop, the play remains
 thesis:
   hysteresis_percent: 1.5
 profiles: [thesis, tuned]

@@ -11,6 +11,9 @@ description: Charge amplifier, open loop, 0-15 um at the flapper (45.7 V peak eq
   17 (docs/model.md); the check is the spec, 3 %, and a tolerance band around the thesis figure.
   At 100 Hz the laser is sampled every 10 kHz step (the ILD2300 can; Section 1.4's 1 kHz limit was
   for the slow position tests), or a cycle would hold only 10 samples.
+differences: >-
+  the charge terms refitted on the mounted assembly; at 100 Hz the mode's lag opens
+  the loop (docs/model.md section 6)
 thesis:
   hysteresis_percent: 1.8
 control_rate_hz: 10000.0

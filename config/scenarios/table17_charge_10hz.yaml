@@ -7,6 +7,8 @@ reproduces: Table 17, Fig. 67
 description: Charge amplifier, open loop, 0-15 um at the flapper (45.7 V peak equivalent drive),
   5 cycles at 10 Hz. The thesis measured 0.8 % hysteresis. Our charge-drive model is fitted to Table
   17 (docs/model.md); the check is the spec, 3 %, and a tolerance band around the thesis figure.
+differences: >-
+  the charge terms refitted on the mounted assembly (docs/model.md section 6)
 thesis:
   hysteresis_percent: 0.8
 control_rate_hz: 1000.0

@@ -7,6 +7,9 @@ reproduces: Table 17, Fig. 66
 description: Charge amplifier, open loop, 0-15 um at the flapper (45.7 V peak equivalent drive),
   5 cycles at 1 Hz. The thesis measured 3.0 % hysteresis. Our charge-drive model is fitted to Table
   17 (docs/model.md); the check is the spec, 3 %, and a tolerance band around the thesis figure.
+differences: >-
+  the charge terms refitted on the mounted assembly (docs/model.md section 6); below
+  the charge amplifier's DC corner the voltage loop returns
 thesis:
   hysteresis_percent: 3.0
 control_rate_hz: 1000.0

@@ -53,7 +53,7 @@ def main(argv=None):
         print(f'campaign: {e}', file=sys.stderr)
         return EXIT_RUN_FAILED
     summary = write_summary(args.out, reports, args.full, args.processes,
-                            time.monotonic() - t0, identification)
+                            time.monotonic() - t0, identification, chosen)
     print(f"campaign: {'PASS' if summary['passed'] else 'FAIL'}: {len(reports)} runs, "
           f"{summary['wall_time_s']:.0f} s; see {os.path.join(args.out, 'campaign.md')}")
     return EXIT_OK if summary['passed'] else EXIT_CHECK_FAILED

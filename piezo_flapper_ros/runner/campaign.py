@@ -251,7 +251,36 @@ def _mean(report, key):
     return float(v) if isinstance(v, (int, float)) else math.nan
 
 
-def write_summary(out_dir, reports, full, processes, wall, identification=None):
+def side_by_side(entries, scenarios):
+    """Rows of the thesis | thesis profile | tuned profile table: one per scenario figure.
+
+    Each profile cell lists (run, ours, passed) of that profile's runs; `differences` is
+    the scenario's account of why its figures are not the thesis's.
+    """
+    by_run = {experiment.run_name(s, p): s for s in scenarios for p in s.profiles}
+    rows, index = [], {}
+    for e in entries:
+        sc = by_run.get(e['scenario'])
+        for fig in e['figures']:
+            key = (sc.name if sc else e['scenario'], fig['metric'])
+            if key not in index:
+                index[key] = len(rows)
+                rows.append({'scenario': key[0], 'reproduces': e['reproduces'],
+                             'metric': fig['metric'], 'thesis': fig['thesis'],
+                             'thesis_profile': [], 'tuned_profile': [],
+                             'differences': sc.differences if sc else ''})
+            cell = 'tuned_profile' if e['profile'] == 'tuned' else 'thesis_profile'
+            rows[index[key]][cell].append({'run': e['scenario'], 'ours': fig['ours'],
+                                           'passed': e['passed']})
+    return rows
+
+
+def _cell(runs):
+    return '; '.join(f"{_fmt(r['ours'])} {'✔' if r['passed'] else '✘'}" for r in runs) or '—'
+
+
+def write_summary(out_dir, reports, full, processes, wall, identification=None,
+                  scenarios=()):
     entries = []
     for r in reports:
         figures = [{'metric': m, 'thesis': t, 'ours': o,
@@ -267,9 +296,10 @@ def write_summary(out_dir, reports, full, processes, wall, identification=None):
                         'passed': all(c['passed'] for c in r['checks']),
                         'wall_time_s': r['wall_time_s'], 'steps': r['steps'],
                         'plots': plots})
+    table = side_by_side(entries, scenarios)
     summary = {'full': full, 'processes': processes, 'wall_time_s': wall,
                'passed': all(e['passed'] for e in entries), 'runs': entries,
-               'identified_compensators': identification or {}}
+               'identified_compensators': identification or {}, 'side_by_side': table}
     with open(os.path.join(out_dir, 'campaign.json'), 'w') as f:
         json.dump(summary, f, indent=2, sort_keys=True, default=experiment._json_default)
     lines = ['# Thesis campaign on the simulator', '',
@@ -277,9 +307,21 @@ def write_summary(out_dir, reports, full, processes, wall, identification=None):
              f"{'in separate processes' if processes else 'composed in one process'}, "
              f'{len(entries)} runs in {wall:.0f} s wall time. '
              f"Overall: **{'PASS' if summary['passed'] else 'FAIL'}**.", '',
-             '| run | profile | reproduces | figure | thesis | ours | difference | '
-             'hysteresis thesis reading / binned | checks |',
-             '|---|---|---|---|---|---|---|---|---|']
+             '## Thesis, thesis profile, tuned profile', '',
+             "Per figure: the thesis's value, the thesis profile's (the thesis's PI, its "
+             'reading of hysteresis) and the tuned profile\'s (`tune` on the identified '
+             "model, the project's binned reading), ✔/✘ the run's checks, and why they "
+             "differ (the scenario's `differences`; docs/campaign.md section 0).", '',
+             '| scenario | figure | thesis | thesis profile | tuned profile | why they differ |',
+             '|---|---|---|---|---|---|']
+    for row in table:
+        lines.append(f"| {row['scenario']} | {row['metric']} | {_fmt(row['thesis'])} | "
+                     f"{_cell(row['thesis_profile'])} | {_cell(row['tuned_profile'])} | "
+                     f"{row['differences'].replace('|', '/')} |")
+    lines += ['', '## Runs', '',
+              '| run | profile | reproduces | figure | thesis | ours | difference | '
+              'hysteresis thesis reading / binned | checks |',
+              '|---|---|---|---|---|---|---|---|---|']
     for e in entries:
         checks = '; '.join(
             f"{'✔' if c['passed'] else '✘'} {c['metric']} "

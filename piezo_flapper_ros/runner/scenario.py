@@ -6,6 +6,8 @@ A scenario is a YAML mapping (config/scenarios/*.yaml):
     reproduces: Table 16 test 6 / Fig. 65
     thesis: {hysteresis_percent: 2.0}   # what the thesis measured there
     description: ...                    # in its own words
+    differences: ...                    # why the simulator's figure differs from the
+                                        # thesis's (campaign.md's side-by-side table)
     control_rate_hz: 10000.0
     seed: 0
     quick: true                         # part of the quick campaign subset
@@ -115,12 +117,13 @@ class Scenario:
     identifies: bool = False
     identified_model: str = 'bare_apa'
     tuned_model: str = 'assembly'
+    differences: str = ''
 
     def as_dict(self):
         return {k: getattr(self, k) for k in (
             'name', 'reproduces', 'description', 'control_rate_hz', 'nodes', 'analysis',
             'checks', 'thesis', 'seed', 'quick', 'bouc_wen_set', 'time_mode', 'profiles',
-            'identifies', 'identified_model', 'tuned_model')}
+            'identifies', 'identified_model', 'tuned_model', 'differences')}
 
 
 _FIELDS = {
@@ -130,6 +133,7 @@ _FIELDS = {
     'quick': (bool, False), 'bouc_wen_set': (str, False), 'time_mode': (str, False),
     'profiles': (list, False), 'identifies': (bool, False),
     'identified_model': (str, False), 'tuned_model': (str, False),
+    'differences': (str, False),
 }
 
 
