@@ -81,7 +81,7 @@
     control_rate_hz: 0.0
     # lockstep: simulated time, plant owns /clock; realtime: wall-clock steps; read-only
     time_mode: 'lockstep'
-    # Step the plant (false: hold, for a runner that starts it once the graph is up)
+    # Step the plant (false: hold, for a runner that starts it once the graph is up or paces it to its recorder)
     running: true
     # Start only when this many subscribers see `measurement`
     min_subscribers: 1

@@ -202,9 +202,10 @@ def simulate(reference, rate_hz, mode='pi_feedforward', plant_params=None, gains
     ``adaptive`` (feedforward modes only): True, or AdaptiveSettings, runs the
     compensator as an AdaptiveInverseBoucWen seeded with compensator_params (True:
     settings_for_plant of the default PlantParams at rate_hz); it observes the plant's
-    piezo voltage and strain gauge at t_k before making the feedforward at t_k, and RunRecord.estimate
-    holds the (A, B, C) it used. ``plant_changes``: (t_s, PlantParams) pairs, each
-    applied with Plant.set_params at the first step with t_k >= t_s (a live change).
+    piezo voltage and strain gauge at t_k before making the feedforward at t_k, and
+    RunRecord.estimate holds the (A, B, C) it used. ``plant_changes``: (t_s, PlantParams)
+    pairs, each applied with Plant.set_params at the first step with t_k >= t_s (a live
+    change).
     ``lead_periods``: the compensator inverts the reference this many periods ahead
     (ReferencePreview; the compensator node's `lead_periods`). An adaptive compensator
     keeps one estimate per amplifier drive (DriveAdaptiveInverse, the charge one seeded

@@ -147,7 +147,7 @@ RUN_SPECS = [
     Param('time_mode', 'lockstep', 'lockstep: simulated time, plant owns /clock; realtime: '
           'wall-clock steps', '', '', choices=('lockstep', 'realtime'), read_only=True),
     Param('running', True, 'Step the plant (false: hold, for a runner that starts it '
-          'once the graph is up)', '', ''),
+          'once the graph is up or paces it to its recorder)', '', ''),
     Param('min_subscribers', 1, 'Start only when this many subscribers see `measurement`',
           '', '', min=0, max=100),
     Param('duration_s', 0.0, 'Stop stepping after this much plant time (0: never)', 's', '',
@@ -267,6 +267,7 @@ class PlantSimulator(Node):
         # Lockstep watchdog: wall time the current step was first published, and the first
         # step the plant took on its own in the running fault (None: no fault).
         self._step_wall = _monotonic()
+        self._held_drive = None     # lockstep: the drive that came while held
         self._fault_k = None
         self._last_command_wall = _monotonic()
         self._next_diag = 0.0
@@ -347,6 +348,10 @@ class PlantSimulator(Node):
         if not self.params['running']:
             # A hold is no silence of the controller: the watchdog counts from the restart.
             self._step_wall = _monotonic()
+            return
+        if self._held_drive is not None:
+            v, self._held_drive = self._held_drive, None
+            self._lockstep_step(v)
             return
         if not self.started:
             if self._graph_ready():
@@ -441,13 +446,21 @@ class PlantSimulator(Node):
             if not self.started or t_ns != current or self._finished():
                 self.counts['stale_commands'] += 1
                 return
-            self.command = v
-            self._record_applied(current, current)
-            self._plant_step(v)
-            self.k += 1
-            self.counts['steps'] += 1
-            self._last_progress = self._step_wall = _monotonic()
-            self._publish_step()
+            if not self.params['running']:
+                # Held (a runner pacing the loop to its recorder): the step waits.
+                self._held_drive = v
+                return
+            self._lockstep_step(v)
+
+    def _lockstep_step(self, v):
+        current = self._t_ns()
+        self.command = v
+        self._record_applied(current, current)
+        self._plant_step(v)
+        self.k += 1
+        self.counts['steps'] += 1
+        self._last_progress = self._step_wall = _monotonic()
+        self._publish_step()
 
     def _on_drive_info(self, msg, info):
         v = entry(msg, 'drive', 'effort')

@@ -201,9 +201,19 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
             raise TimeoutError('the recorder did not meet the publishers within 30 s')
         if on_graph is not None:
             on_graph(graph)
-        run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress)
+        meas_topic = recorder.node.resolve_topic_name('measurement')
+        run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress,
+                     behind=lambda plant_ns: plant_ns // dt_ns + 1 - min(
+                         collector.count('measurement'),
+                         recorder.received.get(meas_topic, 0)))
         # Let the last messages of the other topics (drive, analysis) reach the bag.
         client.spin_until(lambda: False, 0.5)
+        _drain(client, recorder, collector)
+        lost = collector.count('measurement') - recorder.received.get(meas_topic, 0)
+        if lost > 0:
+            # Figures read on a bag with holes would pass for the run's: refuse them.
+            raise RuntimeError(f'the recorder missed {lost} of '
+                               f"{collector.count('measurement')} measurements")
     except NodeDied as e:
         died = e
         raise

@@ -448,6 +448,10 @@ class Collector:
                 chunks.clear()
         return self._messages
 
+    def count(self, topic):
+        """How many messages of `topic` have arrived (without deserialising any)."""
+        return len(self._messages[topic]) + (len(self._raw[topic]) if self._raw else 0)
+
     def matched(self):
         """Return True once every subscription has met its publisher (nothing is missed)."""
         return all(s.get_publisher_count() > 0 for s in self.subscriptions)
@@ -470,8 +474,17 @@ class Collector:
             self.last_stamp_ns = max(self.last_stamp_ns, t)
 
 
-def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, linger_s=None):
+def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, linger_s=None,
+                 behind=None):
     """Start the held plant and spin until the measurement stamped end_ns has arrived.
+
+    behind(plant_ns) (optional) says how many steps the slowest listener outside the loop
+    (the recorder, the runner's collector) is behind the plant, whose time plant_ns is
+    the stamp of its latest diagnostics: beyond PACE_HIGH_STEPS the plant is held
+    (`running` false, a lockstep pause that changes no result) until the listeners are
+    within PACE_LOW_STEPS, so their queues never outgrow the publishers' history
+    (LOCKSTEP_QOS depth) and they lose nothing. TimeoutError when they make no progress
+    for `timeout` s while it is held.
 
     on_progress(t_sim_s) is called about twice a second. Raises TimeoutError when no
     new step has arrived for `timeout` s (a stall, not a slow host: a loaded machine
@@ -485,22 +498,27 @@ def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, li
     """
     from diagnostic_msgs.msg import DiagnosticArray
     faults = []
+    plant_ns = [0]
 
     def on_diagnostics(msg):
         # rclpy gives the byte field as bytes (ERROR is 2).
         faults.extend(st.message for st in msg.status
                       if int.from_bytes(bytes(st.level), 'little') >= 2)
+        s = msg.header.stamp
+        plant_ns[0] = max(plant_ns[0], s.sec * 1_000_000_000 + s.nanosec)
 
     diag_sub = client.node.create_subscription(
         DiagnosticArray, f'{graph.namespace}/diagnostics', on_diagnostics, 100)
     try:
+        lag = None if behind is None else (lambda: behind(plant_ns[0]))
         _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s,
-                      faults)
+                      faults, lag)
     finally:
         client.node.destroy_subscription(diag_sub)
 
 
-def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s, faults):
+def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s, faults,
+                  behind=None):
     if not client.spin_until(lambda: collector.matched() or bool(graph.dead()), 30.0):
         raise TimeoutError('the runner\'s subscriptions did not meet their publishers in 30 s')
     if graph.dead():
@@ -510,6 +528,8 @@ def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger
         raise RuntimeError(f'could not start the plant: {ok[0][1]}')
     next_report = [time.monotonic()]
     seen = [collector.last_stamp_ns, time.monotonic()]
+    next_pace = [time.monotonic()]
+    lagging = [False]
 
     def finished():
         now = time.monotonic()
@@ -518,10 +538,19 @@ def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger
             on_progress(max(collector.last_stamp_ns, 0) * 1e-9)
         if collector.last_stamp_ns != seen[0]:
             seen[:] = [collector.last_stamp_ns, now]
+        if behind is not None and now >= next_pace[0]:
+            next_pace[0] = now + PACE_CHECK_S
+            lagging[0] = behind() > PACE_HIGH_STEPS
         return (collector.last_stamp_ns >= end_ns or bool(graph.dead())
-                or now - seen[1] > timeout)
+                or now - seen[1] > timeout or lagging[0])
 
-    client.spin_until(finished, math.inf)
+    while True:
+        client.spin_until(finished, math.inf)
+        if not lagging[0] or collector.last_stamp_ns >= end_ns or graph.dead():
+            break
+        _hold_for(client, graph, behind, timeout)
+        lagging[0] = False
+        seen[1] = time.monotonic()
     done = collector.last_stamp_ns >= end_ns
     if graph.dead():
         deaths = graph.deaths()
@@ -532,6 +561,38 @@ def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger
         raise TimeoutError(f'run stalled: no step for {timeout} s before t = '
                            f'{end_ns * 1e-9:.6g} s (last step '
                            f'{collector.last_stamp_ns * 1e-9:.6g} s)')
+
+
+# Pacing of the lockstep loop to the listeners outside it (run_lockstep's `behind`): well
+# inside the publishers' keep-last depth of 10,000 (LOCKSTEP_QOS) with the plant's
+# diagnostics period (up to 1,000 steps at 10 kHz) on top, checked this often.
+PACE_HIGH_STEPS = 3000
+PACE_LOW_STEPS = 200
+PACE_CHECK_S = 0.02
+
+
+def _hold_for(client, graph, behind, timeout):
+    # Hold the plant until the listeners have caught up (or a node has died: the caller
+    # reports it), then let it go again.
+    plant = graph.fq('plant_simulator')
+    ok = client.set_parameters(plant, {'running': False})
+    if not ok[0][0]:
+        raise RuntimeError(f'could not hold the plant: {ok[0][1]}')
+    progress = [behind(), time.monotonic()]
+
+    def caught_up():
+        lag, now = behind(), time.monotonic()
+        if lag != progress[0]:
+            progress[:] = [lag, now]
+        return lag <= PACE_LOW_STEPS or now - progress[1] > timeout or bool(graph.dead())
+
+    client.spin_until(caught_up, math.inf)
+    if 'plant_simulator' in graph.dead():
+        return
+    client.set_parameters(plant, {'running': True})
+    if behind() > PACE_LOW_STEPS and not graph.dead():
+        raise TimeoutError(f'the listeners outside the loop made no progress for '
+                           f'{timeout} s, {behind()} steps behind the plant')
 
 
 def _linger(client, graph, collector, linger_s, faults):
