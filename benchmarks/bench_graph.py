@@ -41,8 +41,8 @@ from sensor_msgs.msg import JointState
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from piezo_flapper_ros.runner.graph import (Client, Collector, Graph,  # noqa: E402
-                                            graph_parameters, run_lockstep)
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters  # noqa: E402
+from piezo_flapper_ros.runner.lockstep import run_lockstep  # noqa: E402
 from piezo_flapper_ros.ros.messages import joint_state  # noqa: E402
 from piezo_flapper_ros.ros.node_runner import make_executor  # noqa: E402
 from piezo_flapper_ros.ros.qos import lockstep_publisher, lockstep_subscription  # noqa: E402

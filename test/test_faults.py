@@ -19,7 +19,8 @@ from piezo_flapper_ros.runner import scenario as scn
 from piezo_flapper_ros.bag.reader import decode_joint_state, open_bag
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.runner.graph import (Client, Collector, Graph, graph_parameters, NODES,
-                                            NodeDied, SAFE_VOLTAGE_TOL_V)
+                                            NodeDied)
+from piezo_flapper_ros.runner.lockstep import SAFE_VOLTAGE_TOL_V
 from records import BySender
 
 RATE = 10000.0                  # Hz: the rate the default PI gains are tuned for

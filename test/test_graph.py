@@ -15,7 +15,8 @@ from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.metrics import analyze_cycles, inner_mean
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
+from piezo_flapper_ros.runner.lockstep import run_lockstep
 from piezo_flapper_ros.ros.messages import joint_state
 
 RATE = 10000.0     # Hz, the control rate the default gains are tuned for (docs/model.md)

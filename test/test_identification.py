@@ -365,7 +365,8 @@ def bag_of_table12(tmp_path):
 def _graph_bag(node_params, rate_hz, duration_s, bag_path, run_info):
     """Run the composed graph in lockstep and record it with the package's recorder."""
     from piezo_flapper_ros.bag.recorder import BagRecorder, snapshot_parameters
-    from piezo_flapper_ros.runner.graph import Client, Collector, Graph, run_lockstep
+    from piezo_flapper_ros.runner.graph import Client, Collector, Graph
+    from piezo_flapper_ros.runner.lockstep import run_lockstep
     client = Client()
     graph = Graph(node_params)
     recorder = None

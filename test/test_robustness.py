@@ -16,7 +16,8 @@ from sensor_msgs.msg import JointState
 from piezo_flapper_ros.core import thesis
 from piezo_flapper_ros.core.loop import simulate
 from piezo_flapper_ros.core.signals import make_reference
-from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters, run_lockstep
+from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
+from piezo_flapper_ros.runner.lockstep import run_lockstep
 from piezo_flapper_ros.ros.messages import joint_state
 from piezo_flapper_ros.ros.qos import lockstep_publisher, lockstep_subscription
 from piezo_flapper_ros.schema.topics import MEASUREMENT_NAMES

@@ -191,8 +191,8 @@ def _model_file(tmp_path):
 
 def test_tuned_gains_set_live_make_the_recorded_step_meet_table7(tmp_path):
     from piezo_flapper_ros.bag.recorder import BagRecorder
-    from piezo_flapper_ros.runner.graph import (Client, Collector, Graph, graph_parameters,
-                                                run_lockstep)
+    from piezo_flapper_ros.runner.graph import Client, Collector, Graph, graph_parameters
+    from piezo_flapper_ros.runner.lockstep import run_lockstep
     model = _model_file(tmp_path)
     gains_file = tmp_path / 'gains.yaml'
     rep = tmp_path / 'tune.json'

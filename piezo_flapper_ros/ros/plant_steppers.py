@@ -1,8 +1,9 @@
 """The plant node's two time modes, each a stepper: when a step is taken and what it answers.
 
 LockstepStepper (simulated time): the plant owns /clock; a step is taken when the drive
-stamped with the current step arrives, a wall-clock poll starts the run, re-sends a
-stalled step and runs the watchdog (safe steps at `safe_voltage`). RealtimeStepper: a
+stamped with the current step arrives (held while `running` is false, then taken by the
+poll), a wall-clock poll starts the run, re-sends a stalled step and runs the watchdog
+(safe steps at `safe_voltage`). RealtimeStepper: a
 wall timer steps the plant up to the latest grid point, the command in force over each
 interval being the newest drive received by its end. Both drive the node
 (nodes/plant_simulator.py) through its plant, counts and `publish_step`.
@@ -48,6 +49,7 @@ class LockstepStepper:
         # Watchdog: wall time the current step was first published, and the first step
         # the plant took on its own in the running fault (None: no fault).
         self.step_wall = _monotonic()
+        self.held_drive = None       # the drive that came while held
         self.fault_k = None
         self.next_clock_check = 0.0
         self.clock_shared = False
@@ -81,6 +83,10 @@ class LockstepStepper:
         if not node.params['running']:
             # A hold is no silence of the controller: the watchdog counts from the restart.
             self.step_wall = _monotonic()
+            return
+        if self.held_drive is not None:
+            v, self.held_drive = self.held_drive, None
+            self.step(v)
             return
         if not node.started:
             if node.graph_ready():
@@ -150,6 +156,16 @@ class LockstepStepper:
         if not node.started or t_ns != current or node.finished():
             node.counts['stale_commands'] += 1
             return
+        if not node.params['running']:
+            # Held (a runner pacing the loop to its recorder): the step waits.
+            self.held_drive = v
+            return
+        self.step(v)
+
+    def step(self, v):
+        """Take the current step with drive v and publish the next sample."""
+        node = self.node
+        current = self.t_ns()
         node.command = v
         node.record_applied(current, current)
         node.plant_step(v)

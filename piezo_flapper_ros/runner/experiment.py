@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from . import scenario as scn
-from .graph import Client, Collector, Graph, graph_parameters, NodeDied, run_lockstep
+from .graph import Client, Collector, Graph, graph_parameters, NodeDied
+from .lockstep import run_lockstep
 
 # After the run (or a death) the recorder may still be taking messages from its queues:
 # it is given this long to catch up with what the runner itself received.
@@ -28,7 +29,7 @@ DRAIN_TIMEOUT_S = 5.0
 
 
 def _reference(params):
-    from ..nodes.reference_generator import reference_from, SPECS
+    from ..schema.reference_generator import reference_from, SPECS
     values = {s.name: s.default for s in SPECS}
     values.update(params.get('reference_generator', {}))
     return reference_from(values)
@@ -201,9 +202,19 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
             raise TimeoutError('the recorder did not meet the publishers within 30 s')
         if on_graph is not None:
             on_graph(graph)
-        run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress)
+        meas_topic = recorder.node.resolve_topic_name('measurement')
+        run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress,
+                     behind=lambda plant_ns: plant_ns // dt_ns + 1 - min(
+                         collector.count('measurement'),
+                         recorder.received.get(meas_topic, 0)))
         # Let the last messages of the other topics (drive, analysis) reach the bag.
         client.spin_until(lambda: False, 0.5)
+        _drain(client, recorder, collector)
+        lost = collector.count('measurement') - recorder.received.get(meas_topic, 0)
+        if lost > 0:
+            # Figures read on a bag with holes would pass for the run's: refuse them.
+            raise RuntimeError(f'the recorder missed {lost} of '
+                               f"{collector.count('measurement')} measurements")
     except NodeDied as e:
         died = e
         raise

@@ -6,7 +6,6 @@ the nodes share one context and one executor on a background thread; as processe
 each node is `python -m piezo_flapper_ros.nodes.<node> --ros-args --params-file ...`.
 """
 
-import math
 import os
 import signal
 import subprocess
@@ -449,6 +448,10 @@ class Collector:
                 chunks.clear()
         return self._messages
 
+    def count(self, topic):
+        """How many messages of `topic` have arrived (without deserialising any)."""
+        return len(self._messages[topic]) + (len(self._raw[topic]) if self._raw else 0)
+
     def matched(self):
         """Return True once every subscription has met its publisher (nothing is missed)."""
         return all(s.get_publisher_count() > 0 for s in self.subscriptions)
@@ -468,109 +471,3 @@ class Collector:
     def _saw(self, t):
         if self.end_ns is None or t <= self.end_ns:
             self.last_stamp_ns = max(self.last_stamp_ns, t)
-
-
-def run_lockstep(client, graph, end_ns, collector, timeout, on_progress=None, linger_s=None):
-    """Start the held plant and spin until the measurement stamped end_ns has arrived.
-
-    on_progress(t_sim_s) is called about twice a second. Raises TimeoutError when no
-    new step has arrived for `timeout` s (a stall, not a slow host: a loaded machine
-    only makes a run take longer), or NodeDied (a RuntimeError naming the node, its
-    pid and signal) as soon as a node process exits, instead of waiting forever. Before
-    raising NodeDied it goes on spinning while the plant is alive, for at most
-    `linger_s` s of wall time (default: the plant's lockstep_watchdog_s + LINGER_MARGIN_S),
-    until the plant has raised its fault and
-    its piezo voltage has reached safe_voltage: the safe state lands in what is
-    recorded (docs/faults.md).
-    """
-    from diagnostic_msgs.msg import DiagnosticArray
-    faults = []
-
-    def on_diagnostics(msg):
-        # rclpy gives the byte field as bytes (ERROR is 2).
-        faults.extend(st.message for st in msg.status
-                      if int.from_bytes(bytes(st.level), 'little') >= 2)
-
-    diag_sub = client.node.create_subscription(
-        DiagnosticArray, f'{graph.namespace}/diagnostics', on_diagnostics, 100)
-    try:
-        _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s,
-                      faults)
-    finally:
-        client.node.destroy_subscription(diag_sub)
-
-
-def _run_lockstep(client, graph, end_ns, collector, timeout, on_progress, linger_s, faults):
-    if not client.spin_until(lambda: collector.matched() or bool(graph.dead()), 30.0):
-        raise TimeoutError('the runner\'s subscriptions did not meet their publishers in 30 s')
-    if graph.dead():
-        raise NodeDied(graph.deaths(), during='start-up')
-    ok = client.set_parameters(graph.fq('plant_simulator'), {'running': True})
-    if not ok[0][0]:
-        raise RuntimeError(f'could not start the plant: {ok[0][1]}')
-    next_report = [time.monotonic()]
-    seen = [collector.last_stamp_ns, time.monotonic()]
-
-    def finished():
-        now = time.monotonic()
-        if on_progress is not None and now >= next_report[0]:
-            next_report[0] += 0.5
-            on_progress(max(collector.last_stamp_ns, 0) * 1e-9)
-        if collector.last_stamp_ns != seen[0]:
-            seen[:] = [collector.last_stamp_ns, now]
-        return (collector.last_stamp_ns >= end_ns or bool(graph.dead())
-                or now - seen[1] > timeout)
-
-    client.spin_until(finished, math.inf)
-    done = collector.last_stamp_ns >= end_ns
-    if graph.dead():
-        deaths = graph.deaths()
-        t_sim = max(collector.last_stamp_ns, 0) * 1e-9
-        _linger(client, graph, collector, linger_s, faults)
-        raise NodeDied(deaths, t_sim)
-    if not done:
-        raise TimeoutError(f'run stalled: no step for {timeout} s before t = '
-                           f'{end_ns * 1e-9:.6g} s (last step '
-                           f'{collector.last_stamp_ns * 1e-9:.6g} s)')
-
-
-def _linger(client, graph, collector, linger_s, faults):
-    # After a death, keep the rest of the graph (and the recorder) going until the plant
-    # has reached its safe state, or has died too, or linger_s has passed.
-    plant = graph.node_params.get('plant_simulator', {})
-    watchdog = float(plant.get('lockstep_watchdog_s', 5.0))
-    if linger_s is None:
-        linger_s = watchdog + LINGER_MARGIN_S
-    safe = float(plant.get('safe_voltage', 0.0))
-
-    def safe_state():
-        if 'plant_simulator' in graph.dead() or 'plant_simulator' not in graph.nodes:
-            return True
-        msgs = collector.messages.get('measurement') or []
-        return bool(faults) and bool(msgs) and all(
-            abs(v - safe) <= SAFE_VOLTAGE_TOL_V for v in msgs[-1].effort)
-
-    t0 = time.monotonic()
-    progress = [collector.last_stamp_ns, t0]
-
-    def done():
-        if safe_state():
-            return True
-        now = time.monotonic()
-        if collector.last_stamp_ns != progress[0]:
-            progress[:] = [collector.last_stamp_ns, now]
-        # Still stepping after the watchdog's time: a node outside the loop died, and no
-        # fault will come (the old 1 s margin, for that case only).
-        return now - t0 > watchdog + 1.0 and now - progress[1] < 1.0
-
-    client.spin_until(done, linger_s)
-
-
-# A bound for a plant that never reaches its safe state, not a wait: the linger ends as
-# soon as it does, or once the loop is seen stepping past the watchdog's time. A
-# fresh-clone run at load ~12 saw the fault miss a 1 s margin twice (test_faults).
-LINGER_MARGIN_S = 30.0
-
-# The piezo voltage counts as at safe_voltage within this (the drive's noise-free
-# amplifier settles to well below it within a few steps; docs/faults.md).
-SAFE_VOLTAGE_TOL_V = 0.1

@@ -124,7 +124,7 @@ RUN_SPECS = [
     Param('time_mode', 'lockstep', 'lockstep: simulated time, plant owns /clock; realtime: '
           'wall-clock steps', '', '', choices=('lockstep', 'realtime'), read_only=True),
     Param('running', True, 'Step the plant (false: hold, for a runner that starts it '
-          'once the graph is up)', '', ''),
+          'once the graph is up or paces it to its recorder)', '', ''),
     Param('min_subscribers', 1, 'Start only when this many subscribers see `measurement`',
           '', '', min=0, max=100),
     Param('duration_s', 0.0, 'Stop stepping after this much plant time (0: never)', 's', '',
