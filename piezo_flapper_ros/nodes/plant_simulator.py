@@ -346,8 +346,9 @@ class PlantSimulator(Node):
             self._next_clock_check = now + CLOCK_CHECK_PERIOD_S
             self._check_clock()
         if not self.params['running']:
-            # A hold is no silence of the controller: the watchdog counts from the restart.
-            self._step_wall = _monotonic()
+            # A hold is no silence of the controller: the watchdog and the re-send count
+            # from the restart.
+            self._step_wall = self._last_progress = _monotonic()
             return
         if self._held_drive is not None:
             v, self._held_drive = self._held_drive, None

@@ -204,16 +204,17 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
         meas_topic = recorder.node.resolve_topic_name('measurement')
         run_lockstep(client, graph, steps * dt_ns, collector, timeout, on_progress,
                      behind=lambda plant_ns: plant_ns // dt_ns + 1 - min(
-                         collector.count('measurement'),
-                         recorder.received.get(meas_topic, 0)))
+                         collector.steps_seen, recorder.received.get(meas_topic, 0)))
         # Let the last messages of the other topics (drive, analysis) reach the bag.
         client.spin_until(lambda: False, 0.5)
         _drain(client, recorder, collector)
-        lost = collector.count('measurement') - recorder.received.get(meas_topic, 0)
+        # Steps, not messages: a step the plant re-sent after a stall may reach one
+        # listener twice and the other once (the bag's stamps are what count).
+        lost = collector.steps_seen - recorder.received.get(meas_topic, 0)
         if lost > 0:
             # Figures read on a bag with holes would pass for the run's: refuse them.
-            raise RuntimeError(f'the recorder missed {lost} of '
-                               f"{collector.count('measurement')} measurements")
+            raise RuntimeError(f'the recorder missed {lost} of {collector.steps_seen} '
+                               'measurements')
     except NodeDied as e:
         died = e
         raise

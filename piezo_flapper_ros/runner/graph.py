@@ -425,6 +425,7 @@ class Collector:
         self._messages = {t: [] for t in topics}
         self._raw = {t: [] for t in topics} if raw else None
         self.last_stamp_ns = -1
+        self.steps_seen = 0         # measurements with a new stamp (a re-sent step is not)
         # A stamp past the run's end is nobody's real sample: it must not end the wait.
         self.end_ns = end_ns
         if raw:
@@ -448,10 +449,6 @@ class Collector:
                 chunks.clear()
         return self._messages
 
-    def count(self, topic):
-        """How many messages of `topic` have arrived (without deserialising any)."""
-        return len(self._messages[topic]) + (len(self._raw[topic]) if self._raw else 0)
-
     def matched(self):
         """Return True once every subscription has met its publisher (nothing is missed)."""
         return all(s.get_publisher_count() > 0 for s in self.subscriptions)
@@ -471,6 +468,8 @@ class Collector:
 
     def _saw(self, t):
         if self.end_ns is None or t <= self.end_ns:
+            if t > self.last_stamp_ns:
+                self.steps_seen += 1
             self.last_stamp_ns = max(self.last_stamp_ns, t)
 
 
