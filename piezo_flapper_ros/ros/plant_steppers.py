@@ -81,8 +81,9 @@ class LockstepStepper:
             self.next_clock_check = now + CLOCK_CHECK_PERIOD_S
             self.check_clock()
         if not node.params['running']:
-            # A hold is no silence of the controller: the watchdog counts from the restart.
-            self.step_wall = _monotonic()
+            # A hold is no silence of the controller: the watchdog and the re-send count
+            # from the restart.
+            self.step_wall = self.last_progress = _monotonic()
             return
         if self.held_drive is not None:
             v, self.held_drive = self.held_drive, None
