@@ -23,13 +23,13 @@
     # Nominal step rate, sets the first step dt (0: the plant's default, 10 kHz in simulated time, 1 kHz in real time) [Hz]; plant_simulator.control_rate; read-only
     control_rate_hz: 0.0
     # Real time at 1 kHz: use kp 1.0e6 and ki 1.5e9 instead (schema/pi_controller.py REALTIME_GAINS, docs/performance.md)
-    # Real time: a measurement older than this on arrival (node clock minus the time it was published) is skipped unanswered: the plant refuses a drive that late as stale (plant_simulator's and hardware_bridge's command_timeout_s), and a controller answering a backlog in order never catches up (0: answer every sample; simulated time: never skipped) [s]; plant_simulator.command_timeout_s
+    # Real time: skip, unanswered, a measurement older than this on arrival (0: answer every one; simulated time: never skipped) [s]; plant command_timeout_s; docs/faults.md, "Parameters in detail"
     max_sample_age_s: 0.05
-    # A joining controller (join_held_voltage) takes its reference from the displacement measured at the join to the true one over this time, so a restart after a watchdog fault comes back along a ramp, not with a step response (0: at once) [s]; docs/faults.md
+    # A joining controller ramps its reference from the measured displacement to the true one over this time (0: at once) [s]; docs/faults.md, "Parameters in detail"
     join_ramp_s: 0.2
-    # Start from the voltage the stack holds (the first drive equals it, the integral takes up the difference): auto = in real time, and in simulated time when the stack holds more than 1 mV (a fresh simulated run starts as core.loop.simulate does); docs/faults.md; read-only
+    # Start from the voltage the stack holds (auto: in real time, and in simulated time above 1 mV); docs/faults.md, "Parameters in detail"; read-only
     join_held_voltage: 'auto'
-    # A measurement, reference or feedforward stamped more than this ahead of the plant's time as this node knows it is refused (lockstep: the plant's /clock; real time: the lead of the plant's stamps over their publication); must exceed the /clock period and the reference lookahead [s]; docs/faults.md, "Stamps ahead of the plant"; read-only
+    # Refuse an input stamped more than this ahead of the plant's time as this node knows it (> the /clock period and lookahead) [s]; docs/faults.md, "Stamps ahead of the plant"; read-only
     max_stamp_lead_s: 0.01
     # Most steps held waiting for their reference or feedforward; beyond it the oldest is dropped (counted pending_dropped); docs/faults.md, "Stamps ahead of the plant"; read-only
     pending_steps: 1024

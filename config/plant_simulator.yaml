@@ -89,7 +89,7 @@
     duration_s: 0.0
     # Wall time without the drive for the current step before the measurement is published again [s]
     lockstep_timeout_s: 1.0
-    # Lockstep: wall time without the drive for the current step before the plant raises a command-timeout fault and steps on its own at safe_voltage, one step per 10 ms wall poll, until a drive comes back (0: off) [s]; Section 3.6 emergency stop; 5 x lockstep_timeout_s so re-sending gets its chances first and a slow graph never trips it (docs/performance.md)
+    # Lockstep: wall time without a drive before a command-timeout fault and stepping at safe_voltage (0: off) [s]; Section 3.6 emergency stop; docs/faults.md, "Parameters in detail"
     lockstep_watchdog_s: 5.0
     # Real time: no fresh drive received for this long drives the stack to safe_voltage and raises a fault [s]; Section 3.6 emergency stop
     command_timeout_s: 0.05
@@ -97,7 +97,7 @@
     safe_voltage: 0.0
     # Lockstep: publish /clock every this much plant time (the other nodes pair by stamp, so their clocks only need to follow, not lead) [s]; docs/performance.md; read-only
     clock_period_s: 0.001
-    # Publish `applied_drive`: for every control interval, the voltage in force over it and the age of the sample it answered (the run's real-time timing, interval by interval, for the bag); docs/performance.md; read-only
+    # Publish `applied_drive`: the voltage in force over each control interval and the age of the sample it answered; docs/performance.md; read-only
     publish_applied: false
     # Period of the diagnostics message (plant time) [s]
     diagnostics_period_s: 0.1

@@ -38,7 +38,7 @@
     control_rate_hz: 0.0
     # Steps ahead of the plant the reference is sent, so the reference and feedforward wait at the controller (docs/performance.md); read-only
     lookahead_steps: 2
-    # Send the first reference only once this many subscribers see `reference` (lockstep: the plant re-sends a step nobody answered, so the start waits; in real time the commands would be late instead; 0: no wait); DDS matches each publisher-subscriber pair on its own: a subscriber the graph shows may not be matched to this publisher yet
+    # Send the first reference only once this many subscribers see `reference` (0: no wait); docs/faults.md, "Parameters in detail"
     min_subscribers: 0
     # A measurement stamped more than this ahead of the plant's time as this node knows it is refused (pi_controller's parameter) [s]; docs/faults.md, "Stamps ahead of the plant"; read-only
     max_stamp_lead_s: 0.01

@@ -114,11 +114,6 @@ def check_name(name, what='name'):
     return name
 
 
-def one_line(text):
-    """Return text on one line (a message from outside may hold newlines)."""
-    return ' '.join(str(text).split())
-
-
 # A ROS namespace as rcl accepts it: segments of letters, digits and _, not starting with
 # a digit, joined by / (leading / optional here, '' for none); a parameter file's
 # wildcards * and ** count as segments (identify/tune --target '/**').

@@ -51,7 +51,6 @@ from .settings import (AnalysisError, chirp_band, CYCLE_KINDS, parameter_event_v
 
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 DIAGNOSTIC_ARRAY = 'diagnostic_msgs/msg/DiagnosticArray'
-PARAMETER_EVENT = 'rcl_interfaces/msg/ParameterEvent'
 # The figures of the online `analysis` topic.
 ONLINE_FIGURES = ANALYSIS_FIGURES
 # Issue 10 (beyond the thesis): the plant's last status keys, as numbers in the report,

@@ -73,7 +73,6 @@ class TargetEmulator:
         self.link.counts = self.counts      # its refusals are the target's counters
         self.commands = P.SequenceTracker()
         self.last_host_ns = None
-        self.host_state = P.STATE_IDLE
         self.streaming = False
         self.safe = False
         self.stepping = False            # the plant is frozen until the first stream
@@ -211,7 +210,6 @@ class TargetEmulator:
 
     def _on_host_heartbeat(self, hb, addr, now):
         self._heard_host(addr, now)
-        self.host_state = hb.state
         if hb.state == P.STATE_RUN and not self.streaming:
             self.streaming = True
             self.stream_start = True

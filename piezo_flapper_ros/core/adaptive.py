@@ -187,7 +187,6 @@ class RecursiveBoucWen:
         self.P = np.eye(3) * self.settings.p0
         self.rows = 0
         self.skipped = 0
-        self.projections = 0
         self._block = None
         self._v_last = None
         self._h_obs = 0.0
@@ -308,7 +307,6 @@ class RecursiveBoucWen:
     def _project(self):
         """Move theta into the admissible set (every row, and on a margin change)."""
         st = self.settings
-        before = self.theta.copy()
         sa, sb = self._scale[0], self._scale[1]
         lim = (1.0 - st.margin) * self.d
         th = self.theta.copy()
@@ -336,8 +334,6 @@ class RecursiveBoucWen:
         if not np.all(np.isfinite(th)):
             th = np.array([1.0, 1.0, self._seed.C / self._seed.B])
         self.theta = th
-        if not np.array_equal(th, before):
-            self.projections += 1
 
 
 class AdaptiveInverseBoucWen(InverseBoucWen):

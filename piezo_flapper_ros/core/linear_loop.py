@@ -60,12 +60,6 @@ def controller_response(gains, rate_hz, f):
     return gains.kp + gains.ki / rate_hz / (z - 1.0)
 
 
-def loop_frequency_response(plant, gains, rate_hz, f):
-    """Open-loop L and closed-loop T (reference to strain gauge) at frequencies f (Hz)."""
-    loop = controller_response(gains, rate_hz, f) * plant_frequency_response(plant, rate_hz, f)
-    return loop, loop / (1.0 + loop)
-
-
 def closed_loop_matrix(plant, gains, rate_hz):
     """State matrix of the linear closed loop, states (plant, integral)."""
     phi, gam, c = plant
@@ -180,8 +174,3 @@ class LinearLoop:
             phase_margin_deg=float(pm), crossover_hz=f_gc,
             bandwidth_3db_hz=bandwidth_3db_hz(self.f, cl) if stable else math.nan,
             bandwidth_90deg_hz=phase_crossing_hz(self.f, cl, -90.0) if stable else math.nan)
-
-
-def linear_figures(plant_params, gains, rate_hz, slope):
-    """Poles, margins and closed-loop bandwidth of the loop linearised at `slope` (m/V)."""
-    return LinearLoop(plant_params, slope, rate_hz).figures(gains)

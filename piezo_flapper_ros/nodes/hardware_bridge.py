@@ -82,7 +82,6 @@ class HardwareBridge(Node):
         self.latencies = collections.deque(maxlen=5000)    # command round trips, ns
         self.transits = collections.deque(maxlen=5000)     # sample transit beyond the least
         self.target = {}            # the target's counters from its last heartbeat
-        self.target_state = None
         self.target_session = None
         self.target_rate = None
         self.last_rx_s = None
@@ -223,7 +222,6 @@ class HardwareBridge(Node):
     def _on_heartbeat(self, hb):
         with self.lock:
             self.target = hb.counter_dict()
-            self.target_state = hb.state
             self.target_rate = hb.rate_hz
             if abs(hb.rate_hz - self.rate) > 1e-6 * self.rate:
                 problem = (f'target runs at {hb.rate_hz:g} Hz, control_rate_hz is '

@@ -170,9 +170,8 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     os.makedirs(run_dir, exist_ok=True)
     steps = int(round(ref.duration * sc.control_rate_hz))
     dt_ns = int(round(1e9 / sc.control_rate_hz))
-    # A stall limit, not a run time: the plant's own watchdog acts after
-    # lockstep_watchdog_s (5 s), so a loop silent this long is stuck, while a loaded host
-    # only makes a run slower (a 3,000-step run at 22 steps/s hit a 120 s run limit).
+    # A stall limit, not a run time: a loop silent this long is stuck, while a loaded
+    # host only makes a run slower (docs/faults.md, "Runner limits").
     timeout = timeout or STALL_TIMEOUT_S
     client = Client(f'experiment_{os.getpid()}')
     graph = Graph(params, processes=processes, log_dir=run_dir if processes else None)

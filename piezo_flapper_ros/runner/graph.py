@@ -339,13 +339,9 @@ class Client:
             cli = self._clients[key] = self.node.create_client(srv_type, service)
         if not self.spin_until(cli.service_is_ready, timeout):
             raise TimeoutError(f'service {service} not available within {timeout} s')
-        # One client per service, the request re-sent on it: rmw_fastrtps drops a
-        # response ("client will not receive response") when the server has not matched
-        # the client's response reader shortly after the request came, which a new
-        # client invites at every attempt on a loaded host (a 60 s unanswered
-        # get_parameters). The same client's reader is matched by the next attempt; its
-        # writer reaches a server started again under the same name as soon as it is
-        # discovered. The services used here are idempotent; the first answer wins.
+        # One client per service, the request re-sent on it: a new client per attempt
+        # invites rmw_fastrtps's dropped response (docs/faults.md, "Runner limits").
+        # The services used here are idempotent; the first answer wins.
         futures = []
         try:
             while True:

@@ -167,8 +167,7 @@ def _linger(client, graph, collector, linger_s, faults):
 
 
 # A bound for a plant that never reaches its safe state, not a wait: the linger ends as
-# soon as it does, or once the loop is seen stepping past the watchdog's time. A
-# fresh-clone run at load ~12 saw the fault miss a 1 s margin twice (test_faults).
+# soon as it does, or once the loop is seen stepping past the watchdog's time.
 LINGER_MARGIN_S = 30.0
 
 # The piezo voltage counts as at safe_voltage within this (the drive's noise-free

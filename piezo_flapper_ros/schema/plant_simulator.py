@@ -131,11 +131,10 @@ RUN_SPECS = [
           min=0.0, max=1e6),
     Param('lockstep_timeout_s', 1.0, 'Wall time without the drive for the current step '
           'before the measurement is published again', 's', '', min=0.01, max=60.0),
-    Param('lockstep_watchdog_s', 5.0, 'Lockstep: wall time without the drive for the current '
-          'step before the plant raises a command-timeout fault and steps on its own at '
-          'safe_voltage, one step per 10 ms wall poll, until a drive comes back (0: off)', 's',
-          'Section 3.6 emergency stop; 5 x lockstep_timeout_s so re-sending gets its chances '
-          'first and a slow graph never trips it (docs/performance.md)', min=0.0, max=600.0),
+    Param('lockstep_watchdog_s', 5.0, 'Lockstep: wall time without a drive before a '
+          'command-timeout fault and stepping at safe_voltage (0: off)', 's',
+          'Section 3.6 emergency stop; docs/faults.md, "Parameters in detail"', min=0.0,
+          max=600.0),
     Param('command_timeout_s', 0.05, 'Real time: no fresh drive received for this long '
           'drives the stack to safe_voltage and raises a fault', 's',
           'Section 3.6 emergency stop', min=1e-4, max=10.0),
@@ -144,9 +143,8 @@ RUN_SPECS = [
     Param('clock_period_s', 1e-3, 'Lockstep: publish /clock every this much plant time (the '
           'other nodes pair by stamp, so their clocks only need to follow, not lead)', 's',
           'docs/performance.md', min=0.0, max=1.0, read_only=True),
-    Param('publish_applied', False, 'Publish `applied_drive`: for every control interval, '
-          'the voltage in force over it and the age of the sample it answered (the run\'s '
-          'real-time timing, interval by interval, for the bag)', '', 'docs/performance.md',
+    Param('publish_applied', False, 'Publish `applied_drive`: the voltage in force over each '
+          'control interval and the age of the sample it answered', '', 'docs/performance.md',
           read_only=True),
     Param('diagnostics_period_s', 0.1, 'Period of the diagnostics message (plant time)', 's',
           '', min=1e-3, max=100.0),

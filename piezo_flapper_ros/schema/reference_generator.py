@@ -42,10 +42,8 @@ SPECS = [
           'reference and feedforward wait at the controller (docs/performance.md)', '', '',
           min=0, max=100, read_only=True),
     Param('min_subscribers', 0, 'Send the first reference only once this many subscribers '
-          'see `reference` (lockstep: the plant re-sends a step nobody answered, so the '
-          'start waits; in real time the commands would be late instead; 0: no wait)', '',
-          'DDS matches each publisher-subscriber pair on its own: a subscriber the graph '
-          'shows may not be matched to this publisher yet', min=0, max=100),
+          'see `reference` (0: no wait)', '', 'docs/faults.md, "Parameters in detail"',
+          min=0, max=100),
     Param('max_stamp_lead_s', STAMP_LEAD_S, "A measurement stamped more than this ahead of "
           "the plant's time as this node knows it is refused (pi_controller's parameter)",
           's', 'docs/faults.md, "Stamps ahead of the plant"', min=1e-4, max=1.0,
