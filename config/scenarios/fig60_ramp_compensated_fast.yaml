@@ -14,7 +14,7 @@ description: 'The same ramp with the inverse Bouc-Wen feedforward alone: the ref
   own, as the thesis''s did. Three cycles, the inner one analysed. Fast variant: 1
   s legs instead of 10 s (the model is rate independent at this speed), for the quick campaign.'
 differences: >-
-  as fig60_ramp_compensated, on 1 s legs: the bare-APA compensator under- compensates
+  as fig60_ramp_compensated, on 1 s legs: the bare-APA compensator under-compensates
   the mounted stack; the play is beyond it
 thesis:
   hysteresis_percent: 5.26
