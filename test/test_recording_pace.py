@@ -11,7 +11,7 @@ from piezo_flapper_ros.runner import experiment, lockstep
 from piezo_flapper_ros.runner import scenario as scn
 
 RATE = 10000.0
-STEPS = 3000
+STEPS = 1500
 
 SCENARIO = f"""
 name: paced
@@ -19,7 +19,7 @@ reproduces: none (a slow recorder)
 description: a PI + compensator sine, recorded by a recorder slower than the loop
 control_rate_hz: {RATE}
 nodes:
-  reference_generator: {{kind: sine, amplitude: 7.5e-6, offset: 7.5e-6, frequency_hz: 10.0,
+  reference_generator: {{kind: sine, amplitude: 7.5e-6, offset: 7.5e-6, frequency_hz: 20.0,
                         cycles: 3}}
   pi_controller: {{mode: pi_feedforward}}
   plant_simulator: {{diagnostics_period_s: 0.005}}
@@ -36,7 +36,10 @@ def _slow_down(monkeypatch):
         on_message = make(self, name, conn)
 
         def late(raw, info):
-            time.sleep(2e-4)        # ~1 ms per step over the loop's four topics
+            # 5 ms a step, at most 200 steps/s: slower than the composed loop on a busy
+            # host (500-1,000 steps/s with a core kept busy), so it always falls behind.
+            if name.endswith('/measurement'):
+                time.sleep(5e-3)
             on_message(raw, info)
         return late
     monkeypatch.setattr(bag_recorder.BagRecorder, '_callback', slow)
@@ -60,11 +63,12 @@ def test_slow_recorder_holds_the_plant_and_the_bag_has_every_step(tmp_path, monk
     assert topics['/reference'] >= STEPS + 1
     # The runner held the plant (running false) and let it go again, each time, and the
     # plant did hold: a plant stepping on while `running` is false would leave the
-    # recorder behind until the run's end, one hold in all. (The plant's diagnostics,
-    # the runner's view of its progress, come every 50 steps here.)
+    # recorder behind until the run's end, one hold in all; held, the recorder falls
+    # 300 steps behind about every 270 steps. (The plant's diagnostics, the runner's view
+    # of its progress, come every 50 steps here.)
     holds = [c for c in report['parameter_changes']
              if c['node'].endswith('plant_simulator') and c['name'] == 'running']
-    assert sum(1 for c in holds if c['value'] is False) >= 3
+    assert sum(1 for c in holds if c['value'] is False) >= 2
     assert holds[-1]['value'] is True
     # A lockstep hold changes no result: the figures are the unheld run's, to the bit.
     assert report['hysteresis_percent'] == free['hysteresis_percent']
