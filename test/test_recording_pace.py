@@ -36,8 +36,9 @@ def _slow_down(monkeypatch):
         on_message = make(self, name, conn)
 
         def late(raw, info):
-            # 5 ms a step, at most 200 steps/s: slower than the composed loop on a busy
-            # host (500-1,000 steps/s with a core kept busy), so it always falls behind.
+            # 5 ms a step, at most 200 steps/s: a tenth of the composed loop's pace here
+            # (~2,000 steps/s, docs/bags.md), so even a loop slowed severalfold by a busy
+            # host leaves it behind (it passed in both busy-core soaks of 9d80c5d).
             if name.endswith('/measurement'):
                 time.sleep(5e-3)
             on_message(raw, info)
