@@ -94,14 +94,31 @@ def _drives_by_sample(msgs, t0_ns, n):
     return drives
 
 
+def _feedforwards_by_stamp(msgs, t0_ns, n):
+    """The compensator's feedforward (V) for each sample it stepped, in the order it
+    stepped them (nan: it stepped none for that sample; stamps past the run's last
+    sample, its lookahead, are left out). A re-sent answer repeats stamp and value.
+    """
+    ffs = np.full(n, np.nan)
+    for m in msgs:
+        i, rem = divmod(stamp_to_ns(m.header.stamp) - t0_ns, DT_NS)
+        assert rem == 0 and i >= 0, 'a feedforward off the samples\' grid'
+        if i < n:
+            assert math.isnan(ffs[i]) or ffs[i] == m.effort[0], 'one sample, two answers'
+            ffs[i] = m.effort[0]
+    return ffs
+
+
 def _run_scenario(tmp_path, plant):
-    """Run the point once on `plant`; return (analysis, diagnostics, timing, drives).
+    """Run the point once on `plant`; return (analysis, diagnostics, timing, drives, ffs).
 
     The test process deserialises `analysis` and `diagnostics` only and keeps
     `applied_drive`, `drive` and `measurement` serialised: every deserialising subscriber
     costs CPU the loop needs on two cores. timing: (volts, answered, published) as
     _applied_timing, from the emulator's per-tick record on the bridge. drives: what the
-    controller sent for each sample (_drives_by_sample).
+    controller sent for each sample (_drives_by_sample). ffs: what the compensator
+    sent (_feedforwards_by_stamp): its first reference is the first one it received,
+    which on a starved host came 2 s into a run once (its subscription matched late).
     """
     client = Client()
     target = bridge = None
@@ -128,7 +145,7 @@ def _run_scenario(tmp_path, plant):
         diag = Diagnostics(client, f'/{plant}')
         # Kept serialised until read: deserialising 500 messages a second here would
         # take CPU the loop needs.
-        topics = ('drive', 'measurement') + (
+        topics = ('drive', 'measurement', 'feedforward') + (
             ('applied_drive',) if plant == 'plant_simulator' else ())
         record = Collector(client, '', topics, raw=True)
         client.wait_for_graph(graph, 60.0)
@@ -180,9 +197,10 @@ def _run_scenario(tmp_path, plant):
     timing[2][steps] = got[steps]
     assert (got == timing[2]).all(), 'measurements published and the record disagree'
     drives = _drives_by_sample(record.messages['drive'], t0_ns, steps + 1)
+    ffs = _feedforwards_by_stamp(record.messages['feedforward'], t0_ns, steps + 1)
     # Kept with the test's files: a failure can be replayed offline (_explained).
-    np.savez(tmp_path / f'{plant}_timing.npz', *timing, drives)
-    return collector.messages['analysis'], diag, timing, drives
+    np.savez(tmp_path / f'{plant}_timing.npz', *timing, drives, ffs)
+    return collector.messages['analysis'], diag, timing, drives, ffs
 
 
 def _plant():
@@ -204,12 +222,14 @@ def _figure(t, x, y, published):
         t[published] - START_S, x[published], y[published], 1.0 / F, ref=x[published])}
 
 
-def _core_loop(taken, published, volts=None):
-    """The core loop stepped as the graph's nodes step; return (figures, drives, laser).
+def _core_loop(taken, published, volts=None, stepped=None):
+    """The core loop stepped as the graph's nodes step; return (figures, drives, laser,
+    feedforwards).
 
-    The nodes' rules, each from the same core class: the reference generator answers
-    every published sample with its reference and LOOKAHEAD after it, so the compensator
-    steps on those stamps in order; the controller (StampedLoop, as pi_controller: joining
+    The nodes' rules, each from the same core class: the compensator steps in order on
+    the stamps in ``stepped`` (the run's: those it answered), or with None on those the
+    reference generator sends, every published sample's and LOOKAHEAD after it; the
+    controller (StampedLoop, as pi_controller: joining
     at its first sample along the join ramp, dt from the stamps) steps on the samples in
     ``taken``. ``volts`` (V per interval): the commands the run's stack had, the physics
     of what happened (the safe voltage, late drives, whatever the controller skipped);
@@ -228,8 +248,11 @@ def _core_loop(taken, published, volts=None):
     y = np.empty(n)
     sent = -1
     out = plant.output
+    if stepped is not None:
+        for r in np.flatnonzero(stepped):
+            ff[r] = comp.step(x[r])
     for i in range(n):
-        if published[i]:
+        if published[i] and stepped is None:
             for r in range(max(i, sent + 1), min(i + LOOKAHEAD, n - 1) + 1):
                 ff[r] = comp.step(x[r])
             sent = max(sent, i + LOOKAHEAD)
@@ -239,7 +262,7 @@ def _core_loop(taken, published, volts=None):
         y[i] = out.laser
         if i < n - 1:
             out = plant.step(u[i] if volts is None else volts[i], DT)
-    return _figure(t, x, y, published), u, y
+    return _figure(t, x, y, published), u, y, ff
 
 
 def _check_plant_counts(d, steps, timing):
@@ -290,14 +313,16 @@ def _timing(d):
     return out
 
 
-def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False, faults=0):
+def _explained(name, analysis, timing, drives, ffs, steps, gate_acted, estop=False,
+               faults=0):
     """Check one run against the core, exactly and whatever its timing; return figures.
 
     1. The analyzer's figures are the physics of the commands the stack got (transport
        adds nothing: module volts and back round at 1e-16 relative, stamps on the grid
        pair with the reference).
-    2. The core loop stepped on the samples the run's controller answered, with the
-       stack getting what it got, sends the very drive the controller sent for each:
+    2. The core loop stepped on the samples the run's controller answered, its
+       compensator on those the run's compensator answered (``ffs``), with the stack
+       getting what it got, sends the very feedforward and drive the run sent for each:
        the graph's controller is the core's, under the run's own timing, skipped samples,
        joins, re-joins, faults and all.
     3. The command in force over each interval is the drive of the sample it answers,
@@ -311,7 +336,7 @@ def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False, f
     # By the cycle each message names (a cycle whose boundary samples a late tick
     # skipped is dropped, by the analyzer and by analyze_cycles alike).
     h = {int(m.position[0]): m.position[1] for m in analysis}
-    replay, u, y = _core_loop(taken, published, volts)
+    replay, u, y, ff = _core_loop(taken, published, volts, np.isfinite(ffs))
     # Cycles the analyzer closed before the end of the record (it may close the last
     # one without its last sample).
     good = sorted(i for i in h if START_N + (i + 1) * PERIOD_N < steps)
@@ -322,17 +347,22 @@ def _explained(name, analysis, timing, drives, steps, gate_acted, estop=False, f
     assert np.allclose([replay[i] for i in good], [h[i] for i in good], rtol=0.0, atol=1e-6)
     assert np.isnan(u[~taken]).all() and np.isfinite(u[taken]).all()
     worst = float(np.max(np.abs(u[taken] - drives[taken]))) if taken.any() else math.inf
+    answered_ff = np.isfinite(ffs)
+    worst_ff = (float(np.max(np.abs(ff[answered_ff] - ffs[answered_ff])))
+                if answered_ff.any() else math.inf)
     j = np.flatnonzero(answered >= 0)
     applied = np.abs(volts[j] - drives[answered[j]])
-    report = (f'{name}: {int(taken.sum())} of {steps + 1} samples answered, '
-              f'{int((~published).sum())} not published, '
-              f'{int(np.count_nonzero(answered != np.arange(steps)))} intervals without '
-              f'their own drive; |model drive - sent| max {worst:.3g} V, |applied - sent| '
-              f'max {float(np.max(applied)) if j.size else 0.0:.3g} V')
+    report = (f'{name}: {int(taken.sum())} of {steps + 1} samples answered, the first '
+              f'{int(np.argmax(taken))}, {int(answered_ff.sum())} by the compensator, the '
+              f'first {int(np.argmax(answered_ff))}; {int((~published).sum())} not '
+              f'published, {int(np.count_nonzero(answered != np.arange(steps)))} intervals '
+              f'without their own drive; |model - sent| max {worst_ff:.3g} V feedforward, '
+              f'{worst:.3g} V drive; |applied - sent| '
+              f'max {float(np.nanmax(applied)) if j.size else 0.0:.3g} V')
     print(report)
     # 1e-6 V: the same float operations give the same drive, while one sample stepped
     # differently shifts the later drives by ki*e*dt, ~0.1 V at 0.1 um of error.
-    assert worst <= 1e-6, report
+    assert worst_ff <= 1e-6 and worst <= 1e-6, report
     if estop:
         # The e-stop is the physics of what was applied: the laser of the replayed
         # commands crosses the window for 3 consecutive samples.
@@ -359,22 +389,23 @@ def test_table16_1hz_on_simulator_and_on_bridge_is_the_core_loop_under_each_runs
     """
     steps = int(round((START_S + CYCLES / F) * RATE))
     n = steps + 1
-    an_br, diag_br, timing_br, drives_br = _run_scenario(tmp_path, 'hardware_bridge')
-    an_sim, diag_sim, timing_sim, drives_sim = _run_scenario(tmp_path, 'plant_simulator')
+    an_br, diag_br, timing_br, drives_br, ffs_br = _run_scenario(tmp_path, 'hardware_bridge')
+    an_sim, diag_sim, timing_sim, drives_sim, ffs_sim = _run_scenario(tmp_path,
+                                                                      'plant_simulator')
     d_br, d_sim = diag_br.last, diag_sim.last
     c_br = _check_bridge_counts(d_br, steps, timing_br)
     c_sim = _check_plant_counts(d_sim, steps, timing_sim)
     lat_br, lat_sim = _timing(d_br), _timing(d_sim)
     gate = sum(int(d_br.get(k, 0)) for k in ('timeouts', 'estops', 'slew_limited_commands'))
-    h_br = _explained('bridge', an_br, timing_br, drives_br, steps, gate > 0,
+    h_br = _explained('bridge', an_br, timing_br, drives_br, ffs_br, steps, gate > 0,
                       estop=int(d_br['estops']) > 0,
                       faults=int(d_br['timeouts']) + int(d_br['estops']))
-    h_sim = _explained('simulator', an_sim, timing_sim, drives_sim, steps, False,
+    h_sim = _explained('simulator', an_sim, timing_sim, drives_sim, ffs_sim, steps, False,
                        faults=int(d_sim['timeouts']))
     # The ideal loop: every sample published and answered, every drive in force over its
     # own interval.
     every = np.ones(n, dtype=bool)
-    h0, _, y0 = _core_loop(every, every)
+    h0, _, y0, _ = _core_loop(every, every)
     # The default e-stop window (Table 5's stroke + Table 7's overshoot) holds the ideal
     # 0-15 um loop: it reaches the stroke (within the 0.1 um noise) and stays inside.
     assert STROKE - 0.3e-6 < y0.max() < ESTOP_WINDOW_M

@@ -382,9 +382,10 @@ def _graph_bag(node_params, rate_hz, duration_s, bag_path, run_info):
         run_lockstep(client, graph, steps * int(round(1e9 / rate_hz)), collector, 300.0)
         client.spin_until(lambda: False, 0.5)
     finally:
-        graph.stop()
+        # The recorder's readers first (experiment.run: a Fast DDS deadlock otherwise).
         if recorder is not None:
             recorder.close()
+        graph.stop()
         client.close()
     return str(bag_path)
 

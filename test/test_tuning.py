@@ -236,9 +236,10 @@ def test_tuned_gains_set_live_make_the_recorded_step_meet_table7(tmp_path):
         run_lockstep(client, graph, steps * int(round(1e9 / RATE)), collector, 120.0)
         client.spin_until(lambda: False, 0.5)
     finally:
-        graph.stop()
+        # The recorder's readers first (experiment.run: a Fast DDS deadlock otherwise).
         if recorder is not None:
             recorder.close()
+        graph.stop()
         client.close()
     run = identify.load_run(bag, sensor='laser')
     assert run.t.size == steps + 1

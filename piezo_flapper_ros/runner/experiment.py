@@ -221,16 +221,19 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
     finally:
         if recorder is not None:
             _drain(client, recorder, collector)
-        graph.stop()
+        # The recorder's readers go before the graph's participants do: Fast DDS 3.2
+        # deadlocked once deleting a reader while it removed a departed participant's
+        # writers (docs/testing.md, "A hang in Fast DDS").
         if rec_thread is not None:
             rec.executor.shutdown(timeout_sec=5.0)
             rec_thread.join(5.0)
         if recorder is not None:
             recorder.close()
-            if died is not None:
-                died.bag, died.recorder = bag_path, recorder.status()
-                _write_fault(run_dir, died)
         rec.close()
+        graph.stop()
+        if recorder is not None and died is not None:
+            died.bag, died.recorder = bag_path, recorder.status()
+            _write_fault(run_dir, died)
         client.close()
     wall = time.monotonic() - t_wall
     report = analyze_bag(bag_path, run_dir)
