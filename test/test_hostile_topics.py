@@ -15,7 +15,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.parameter import Parameter
 
-from piezo_flapper_ros.ros.guards import StampBuffer
+from piezo_flapper_ros.ros.guards import StampBound, StampBuffer
 from piezo_flapper_ros.ros.messages import joint_state
 from piezo_flapper_ros.schema.timing import (MAX_FUTURE_NS, STAMP_DRIFT, STAMP_HORIZON_S,
                                              STAMP_LEAD_S)
@@ -101,6 +101,12 @@ def test_a_flood_of_unpaired_stamps_stays_bounded_and_costs_no_sort(ctx):
         lead = 300_000_000
         assert lead < MAX_FUTURE_NS
         dt = 1_000_000
+        # The target has run past the bound's learning horizon (StampBound: before it, a
+        # stamp near the node's clock passes too, and this test's synthetic times fall
+        # behind the node's clock as it runs).
+        learnt = int(STAMP_HORIZON_S * 1e9) + 10 * dt
+        for k in range(0, learnt, 10 * dt):
+            step(node, now + lead + k - learnt, now + k - learnt)
         for k in range(3):
             step(node, now + lead + k * dt, now + k * dt)
         assert node.stepper.last_ns == now + lead + 2 * dt
@@ -183,6 +189,60 @@ def test_realtime_bound_survives_a_stalled_publisher_catching_up(ctx):
         assert node.guard.counts['stamp_in_future'] == 3
     finally:
         node.destroy_node()
+
+
+class _Clock:
+    """A node's clock for StampBound alone: `ns` moves only when a test moves it."""
+
+    def __init__(self, ns):
+        self.nanoseconds = ns
+
+    def get_clock(self):
+        return self
+
+    def now(self):
+        return self
+
+
+def _accepted(bound, t_ns, src_ns):
+    if bound.excess(t_ns, src_ns) > 0:
+        return False
+    bound.observe(t_ns, src_ns)
+    return True
+
+
+def test_realtime_bound_learns_the_lead_after_a_late_start():
+    # The soak at e0d3014: the reference generator's first references, on a starved host,
+    # were published ~0.3 s after their stamps, then on time. The bound kept the late
+    # start's lead and refused every later reference for good: the compensator answered
+    # 6 of 2501 samples. Now the first STAMP_HORIZON_S of publication time also passes a
+    # stamp within max_stamp_lead_s of the node's clock and learns its lead.
+    t0, dt, late = 10**18, 2_000_000, 300_000_000
+    clock = _Clock(t0)
+    bound = StampBound(clock, False)
+    for k in range(3000):                       # 6 s at 500 Hz, the host clock keeping up
+        stamp = t0 + k * dt
+        clock.nanoseconds = stamp + (late if k < 20 else 100_000)
+        assert _accepted(bound, stamp + 2 * dt, clock.nanoseconds), k
+    # Learnt: 20 ms beyond the plant's lead is refused at once, within it accepted.
+    assert not _accepted(bound, stamp + 20_000_000, clock.nanoseconds)
+    assert _accepted(bound, stamp + 3 * dt, clock.nanoseconds)
+
+
+def test_realtime_bound_learning_does_not_let_a_forger_ahead_of_the_clock_in():
+    # While the lead is learnt a stamp passes on the node's clock only within
+    # max_stamp_lead_s of it: one 20 ms beyond both the clock and the plant's lead is
+    # refused, and the learnt lead stays the plant's.
+    t0, dt = 10**18, 1_000_000
+    clock = _Clock(t0)
+    bound = StampBound(clock, False)
+    for k in range(500):
+        clock.nanoseconds = t0 + k * dt
+        assert _accepted(bound, clock.nanoseconds + 2 * dt, clock.nanoseconds)
+        if k % 100 == 50:
+            assert not _accepted(bound, clock.nanoseconds + 2 * dt + 20_000_000,
+                                 clock.nanoseconds)
+    assert bound.leads[0][1] == 2 * dt
 
 
 def test_reference_beyond_the_stack_is_refused_as_a_fault_on_diagnostics(ctx):

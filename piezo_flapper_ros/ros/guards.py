@@ -33,7 +33,11 @@ class StampBound:
     sample after the catch-up would be refused (issue 22's 64-sample window did). In real
     time before the first accepted stamp, and for a message without a publication time
     (handed over in process), the node's clock + MAX_FUTURE_NS holds (a restarted node,
-    a target that drifted during a long run).
+    a target that drifted during a long run). Over the first ``horizon_s`` of publication
+    time a stamp within ``lead_ns`` of the node's clock passes too, and its lead is taken
+    in without the drift limit: a start on a loaded host publishes its first samples late,
+    with a lead too low to be the plant's, and a bound that low refuses every on-time
+    sample after it for good.
     """
 
     def __init__(self, node, sim_time, lead_s=STAMP_LEAD_S, horizon_s=STAMP_HORIZON_S):
@@ -45,6 +49,7 @@ class StampBound:
         self.leads = collections.deque()
         self.last_src = None
         self.clock_max = 0
+        self.learn_until = None     # publication ns up to which the lead is being learnt
 
     def excess(self, t_ns, src_ns=None):
         """Return how far (ns) t_ns is beyond the bound: > 0 means refuse it."""
@@ -60,7 +65,10 @@ class StampBound:
         if not src_ns or not self.leads:
             # No publication time (a message handed over in process): the clock's bound.
             return t_ns - (now + MAX_FUTURE_NS)
-        return (t_ns - src_ns) - (self.leads[0][1] + self.lead_ns)
+        lead = (t_ns - src_ns) - (self.leads[0][1] + self.lead_ns)
+        if self.last_src < self.learn_until:
+            return min(lead, t_ns - (now + self.lead_ns))
+        return lead
 
     def observe(self, t_ns, src_ns=None):
         """Take an accepted stamp as the plant's time (real time: its lead, rate-limited)."""
@@ -69,7 +77,11 @@ class StampBound:
         src = src_ns
         lead = t_ns - src
         leads = self.leads
-        if leads:
+        now = self.node.get_clock().now().nanoseconds
+        if not leads:
+            self.last_src = None
+            self.learn_until = src + self.horizon_ns
+        elif self.last_src >= self.learn_until or t_ns > now + self.lead_ns:
             grow = STAMP_DRIFT * max(0, src - self.last_src)
             lead = min(lead, leads[0][1] + int(grow))
         while leads and leads[-1][1] <= lead:
@@ -77,7 +89,7 @@ class StampBound:
         leads.append((src, lead))
         # Aged by publication time, never past this node's clock: a forged publication
         # time ahead must not push the true lead out of the horizon.
-        edge = min(src, self.node.get_clock().now().nanoseconds) - self.horizon_ns
+        edge = min(src, now) - self.horizon_ns
         while leads[0][0] < edge and len(leads) > 1:
             leads.popleft()
         self.last_src = src if self.last_src is None else max(self.last_src, src)
