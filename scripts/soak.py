@@ -15,6 +15,7 @@ import argparse
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -82,6 +83,9 @@ def main(argv=None):
     ap.add_argument('--workdir', default=None, help='where the clones go (default: /tmp)')
     ap.add_argument('--keep', action='store_true', help='keep passing clones too')
     args = ap.parse_args(argv)
+    # A soak stopped by SIGTERM must not leave its busy process spinning (one did, and
+    # the next soak ran with both cores busy): exit through run_once's finally.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     if args.runs < 1:
         ap.error('runs must be at least 1')
     ref = subprocess.run(['git', '-C', ROOT, 'rev-parse', '--short', args.ref],

@@ -22,6 +22,8 @@ from piezo_flapper_ros.runner.lockstep import run_lockstep
 from piezo_flapper_ros.schema import plant_simulator
 from piezo_flapper_ros.schema.timing import stamp_to_ns
 
+from records import spin_until_quiet
+
 RATE = 10000.0
 DT_NS = 100_000
 STROKE = thesis.CLOSED_LOOP_STROKE_M
@@ -64,6 +66,10 @@ def _run(params, f, cycles, processes=False, during=None, topics=(), col_ref=Non
         run_lockstep(client, graph, end_ns, col, 300.0,
                      on_progress=during and (lambda t_s: during(client, t_s)))
         client.spin_until(lambda: len(col.messages['analysis']) >= cycles, 60.0)
+        if 'compensator_estimate' in topics:
+            # Its last estimates follow the plant's last samples (the compensator observes
+            # a lookahead behind): a soak run's two lists, lasers equal, ended differently.
+            spin_until_quiet(client, lambda: len(col.messages['compensator_estimate']))
         # The plant's last diagnostics: it sends one every diagnostics_period_s of plant
         # time, so the last of the run is stamped within one period of its end.
         period_ns = int(round(PLANT_DIAG_PERIOD_S * 1e9))

@@ -274,7 +274,8 @@ class _Return:
         return True
 
 
-def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_voltage_step():
+def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_voltage_step(
+        tmp_path):
     # The Table 16 1 Hz point in real time as processes under SCHED_FIFO, after a 0.5 s
     # settle. In cycle 1 the analyzer is SIGKILLed and started again; in cycle 3 the
     # controller. The plant's command watchdog drives the stack to safe_voltage, the
@@ -294,7 +295,8 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
         'plant_simulator': {'duration_s': seconds, 'internal_rate_hz': INTERNAL_RATE_HZ},
     }, RATE, 'realtime', listeners=1)
     client = Client()
-    graph = Graph(params, processes=True)
+    # The nodes' logs stay with the test's files: a restarted node's refusals are there.
+    graph = Graph(params, processes=True, log_dir=str(tmp_path))
     try:
         graph.start()
         for p in graph.procs.values():
@@ -407,9 +409,11 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
             # of the run (a fresh-clone run, the other real-time tests 15-22 % late).
             pytest.skip(f'{100 * late_share:.0f} % of the commands late outside the outage: '
                         'the restarted controller did not drive the plant before the end')
+        log = (tmp_path / 'pi_controller.log').read_text(errors='replace').splitlines()
         assert cleared, ('the restarted controller never drove the plant: in the graph '
                          f'{(ctrl.at - restarted_at["pi_controller"]) * 1e-9:.1f} s after its '
-                         f'start, {(run_end - ctrl.at) * 1e-9:.1f} s before the end')
+                         f'start, {(run_end - ctrl.at) * 1e-9:.1f} s before the end; its '
+                         f'log ends: {log[-6:]}')
         pytest.skip('the restarted controller drove the plant (its fault cleared at '
                     f'{(cleared[0][1] - origin) * 1e-9:.3f} s) but none of its drives '
                     f'reached this runner; {100 * late_share:.0f} % late outside the outage')
