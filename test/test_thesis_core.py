@@ -303,14 +303,17 @@ def test_sensor_noise_in_the_loop_dithers_the_bouc_wen_state_away():
     # (by 2·B·|h|·δ per ±δ), and at 0.05 Hz the noise's voltage travel (~2000 V per cycle
     # against 125 V of signal) leaves the stack nearly linear. The 15 um peak drive then
     # falls to the linear image 15 um/(stroke_gain·d) = 45.4 V, close to Section 4.3's
-    # 45 V by coincidence; without noise the loop needs the full hysteretic range.
-    _, v_noisy, _ = _table16_run(0.05, 'pi')
+    # 45 V by coincidence; without noise the loop needs the full hysteretic range. The
+    # thesis's PI, whose 0.05 Hz run the Table 16 test above made (cached): 45.7 V (the
+    # default gains give 45.4 V, the noise-free runs 53.7 and 53.9 V).
+    _, v_noisy, _ = _table16_run(0.05, 'pi', THESIS_PI)
     assert v_noisy == pytest.approx(V_15UM, abs=1.0)
     assert v_noisy == pytest.approx(thesis.V_REF_15UM_V, abs=1.5)
     ref = signals.Sine(amplitude=thesis.CLOSED_LOOP_STROKE_M / 2,
                        offset=thesis.CLOSED_LOOP_STROKE_M / 2, frequency_hz=0.05, cycles=2)
     # Without noise, on the thesis's model: the loop's full hysteretic range shows.
-    rec = loop.simulate(ref, RATE, 'pi', thesis_model(PlantParams(strain_gauge_noise_m=0.0)))
+    rec = loop.simulate(ref, RATE, 'pi', thesis_model(PlantParams(strain_gauge_noise_m=0.0)),
+                        THESIS_PI)
     steady = rec.t >= ref.period
     assert np.max(rec.drive[steady]) > V_15UM + 5.0
     assert np.min(rec.drive[steady]) < -3.0
