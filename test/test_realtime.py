@@ -45,6 +45,11 @@ PRIORITY = 20                # SCHED_FIFO, as test_hardware_bridge.py's nodes
 INTERNAL_RATE_HZ = 20000.0
 
 
+# The plant's counts a failed restart test prints.
+PLANT_COUNTS = ('rejected_commands', 'late_commands', 'in_time_commands', 'timeouts',
+                'safe_steps')
+
+
 class PlantDiagnostics:
     """The plant's diagnostics as {key: value} dicts, in arrival order."""
 
@@ -413,7 +418,9 @@ def test_restarted_analyzer_and_controller_resume_a_realtime_run_without_a_volta
         assert cleared, ('the restarted controller never drove the plant: in the graph '
                          f'{(ctrl.at - restarted_at["pi_controller"]) * 1e-9:.1f} s after its '
                          f'start, {(run_end - ctrl.at) * 1e-9:.1f} s before the end; its '
-                         f'log ends: {log[-6:]}')
+                         f'log ends: {log[-6:]}; its last diagnostics: '
+                         f'{diag.others.get("/pi_controller", [])[-2:]}; the plant\'s: '
+                         f'{ {k: d.get(k) for k in PLANT_COUNTS} }')
         pytest.skip('the restarted controller drove the plant (its fault cleared at '
                     f'{(cleared[0][1] - origin) * 1e-9:.3f} s) but none of its drives '
                     f'reached this runner; {100 * late_share:.0f} % late outside the outage')
