@@ -304,8 +304,8 @@ def test_sensor_noise_in_the_loop_dithers_the_bouc_wen_state_away():
     # against 125 V of signal) leaves the stack nearly linear. The 15 um peak drive then
     # falls to the linear image 15 um/(stroke_gain·d) = 45.4 V, close to Section 4.3's
     # 45 V by coincidence; without noise the loop needs the full hysteretic range. The
-    # thesis's PI, whose 0.05 Hz run the Table 16 test above made (cached): 45.7 V (the
-    # default gains give 45.4 V, the noise-free runs 53.7 and 53.9 V).
+    # thesis's PI, whose 0.05 Hz run the Table 16 test above made (cached): 45.7 V, and
+    # 53.7 V noise-free (53.9 V with the default gains).
     _, v_noisy, _ = _table16_run(0.05, 'pi', THESIS_PI)
     assert v_noisy == pytest.approx(V_15UM, abs=1.0)
     assert v_noisy == pytest.approx(thesis.V_REF_15UM_V, abs=1.5)

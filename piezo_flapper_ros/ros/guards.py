@@ -79,7 +79,6 @@ class StampBound:
         leads = self.leads
         now = self.node.get_clock().now().nanoseconds
         if not leads:
-            self.last_src = None
             self.learn_until = src + self.horizon_ns
         elif self.last_src >= self.learn_until or t_ns > now + self.lead_ns:
             grow = STAMP_DRIFT * max(0, src - self.last_src)

@@ -223,7 +223,7 @@ def run(sc, out_dir, processes=False, timeout=None, on_progress=None, on_graph=N
             _drain(client, recorder, collector)
         # The recorder's readers go before the graph's participants do: Fast DDS 3.2
         # deadlocked once deleting a reader while it removed a departed participant's
-        # writers (docs/testing.md, "A hang in Fast DDS").
+        # writers (docs/testing.md, "Fresh-clone runs").
         if rec_thread is not None:
             rec.executor.shutdown(timeout_sec=5.0)
             rec_thread.join(5.0)
